@@ -1,0 +1,1 @@
+../slot_companion/config/default.yaml

@@ -1,0 +1,115 @@
+"""The ``slot-companion`` command line.
+
+Exit codes: 0 success, 1 a run or check failed, 2 bad input (configuration, arguments).
+Operator-facing errors are one line on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+
+from . import __version__
+from .config import Config, ConfigError, load_config
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+def _add_config_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--config", action="append", default=[], metavar="FILE",
+        help="YAML overlay on the packaged defaults; repeat to stack (applied in order)",
+    )
+    parser.add_argument(
+        "--set", action="append", default=[], dest="overrides", metavar="KEY.PATH=VALUE",
+        help="override one parameter, e.g. --set ot_mpc.w_p=0 (applied after all --config files)",
+    )
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """The configuration named by ``--config`` and ``--set``."""
+    return load_config(args.config, args.overrides)
+
+
+def cmd_check_config(args: argparse.Namespace) -> int:
+    status = EXIT_OK
+    for path in args.files:
+        try:
+            load_config([path])
+        except ConfigError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            status = EXIT_BAD_INPUT
+        else:
+            print(f"{path}: ok")
+    return status
+
+
+def _bench_args(parser: argparse.ArgumentParser) -> None:
+    _add_config_args(parser)
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--only", action="append", metavar="ENTRY", help="run only this entry (repeatable)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the benchmark's random inputs")
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .evaluation import bench
+
+    config = config_from_args(args)
+    try:
+        result = bench.run(config, args.only, seed=args.seed)
+    except KeyError as exc:
+        print(f"error: {exc.args[0]}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for name, entry in result.items():
+            print(f"{name:14s} " + "  ".join(f"{k}={v}" for k, v in entry.items()))
+    return EXIT_FAILED if any("error" in e for e in result.values()) else EXIT_OK
+
+
+#: subcommand -> (help, argument adder, handler); later modules add theirs here.
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[..., int]]] = {
+    "check-config": (
+        "validate YAML files (each as an overlay on the defaults); exit 2 on the first error in each",
+        lambda p: p.add_argument("files", nargs="+", metavar="FILE"),
+        cmd_check_config,
+    ),
+    "bench": (
+        "time the numeric cores on this machine",
+        _bench_args,
+        cmd_bench,
+    ),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="slot-companion",
+        description="SLOT-MPC offboard companion: object tracking + self-localization MPC over MAVLink.",
+    )
+    parser.add_argument("--version", action="version", version=f"slot-companion {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (help_text, add_args, handler) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add_args(p)
+        p.set_defaults(handler=handler)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return EXIT_BAD_INPUT
+    try:
+        return args.handler(args)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,9 @@
+"""Typed, validated parameters loaded from YAML: the one place for defaults (``default.yaml``)."""
+
+from .loader import DEFAULT_CONFIG_PATH, ConfigError, deep_merge, load_config, parse_yaml, read_yaml_mapping
+from .schema import Config
+
+__all__ = [
+    "DEFAULT_CONFIG_PATH", "Config", "ConfigError", "deep_merge", "load_config", "parse_yaml",
+    "read_yaml_mapping",
+]

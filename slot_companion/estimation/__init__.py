@@ -1,0 +1,1 @@
+"""Measurement model and FIM, object information filter, Kalman predictor, visual odometry."""

@@ -1,0 +1,1 @@
+"""Frame sources, object detector, image features and the feature map."""

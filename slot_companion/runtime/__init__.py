@@ -1,0 +1,1 @@
+"""Pipeline (one synchronous control cycle), asyncio daemon, supervisor, flight log."""
