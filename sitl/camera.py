@@ -1,0 +1,379 @@
+"""RGB-D camera renderer: ground by homography of its texture, the ground robot drawn in.
+
+Entry point::
+
+    cam = Camera(CameraSpec(), world, objects=[robot], rng=np.random.default_rng(0))
+    rgb, depth_mm = cam.render(p_w_m, R_w_c, t_s)   # uint8 (H, W, 3) R,G,B order; uint16 (H, W) mm
+    rgb, z_m = cam.render_clean(p_w_m, R_w_c, t_s)  # noise-free; float32 true depth in m, inf = nothing
+    uv_px, z_m = cam.project(points_w_m, p_w_m, R_w_c)
+
+Pose: ``p_w_m`` is the camera's optical centre in world ENU (m), ``R_w_c`` maps paper-camera-frame
+vectors into the world (camera frame C: optical axis +x, y left, z up; at zero gimbal angles it
+equals body FLU). The OpenCV frame (x right, y down, z forward) is used only inside this module.
+The renderer reads the true pose; what it returns is what a real RGB-D camera gives (no pose).
+
+Image: pinhole, no distortion, pixel centres at integer coordinates (cx = 319.5 is the centre of a
+640 px row). Ground = ``world.texture`` warped by ``cv2.warpPerspective`` of the plane's homography
+(one call per band of rows, each from the texture pyramid level with 1-2 texels per pixel so that
+far ground is not aliased); beyond the world's extent the ground is white (grey ``world.WHITE``);
+above the horizon a uniform sky colour with invalid depth. Objects: boxes with Lambert-shaded
+coloured sides and a white top face carrying the ArUco tag (the white margin is its quiet zone),
+drawn face by face with back-face culling, near-plane clipping and an exact per-pixel ray-face
+test with a depth test, so objects occlude the ground and each other correctly.
+
+Depth: distance along the optical axis (OpenCV z), computed in closed form per pixel (plane and box
+faces), in millimetres; 0 = invalid (sky, or outside ``[depth_min_m, depth_max_m]`` after noise).
+
+Noise (both drawn from the ``rng`` passed in; pass a seeded Generator for repeatable frames):
+
+- RGB: additive Gaussian, std ``rgb_noise_std`` digital numbers per channel, saturated to 0..255.
+- Depth, L515-like (time of flight, noise growing about linearly with range): Gaussian with
+  ``std(z) = depth_noise_std0_m + depth_noise_std_per_m * z``; defaults 1.5 mm + 1.2 mm/m, i.e.
+  2.7 mm at 1 m, 3.9 mm at 2 m, 6.3 mm at 4 m, 12.3 mm at 9 m (an L515 states about 2.5 mm
+  precision at 1 m and 5-14 mm accuracy up to 9 m). Then rounded to whole millimetres.
+
+For speed (target >= 200 frames/s at 640x480), per-frame noise is taken from banks of Gaussian
+samples drawn once from ``rng`` at construction, at a random offset drawn from ``rng`` per frame;
+each pixel's noise is an N(0, std^2) sample, neighbouring pixels are independent.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .objects import GroundRobot
+from .world import WHITE, World
+
+#: columns: OpenCV camera axes (x right, y down, z forward) expressed in the paper camera frame C
+R_C_CV = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+SKY_RGB = (190, 210, 235)
+_NEAR_M = 0.02
+_LIGHT_W = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
+_TOP_PX_PER_M = 1200.0  # top-face texture resolution (0.2 m tag -> 240 px, 40 px per cell)
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """Intrinsics (px), valid depth range (m), rate (Hz) and noise of the simulated RGB-D camera."""
+
+    width_px: int = 640
+    height_px: int = 480
+    fx_px: float = 457.0
+    fy_px: float = 457.0
+    cx_px: float = 319.5
+    cy_px: float = 239.5
+    depth_min_m: float = 0.25
+    depth_max_m: float = 9.0
+    rate_hz: float = 30.0
+    rgb_noise_std: float = 2.0  # DN (0..255 scale) per channel
+    depth_noise_std0_m: float = 0.0015  # m, std at zero range
+    depth_noise_std_per_m: float = 0.0012  # m of std per m of range
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, key: str, rule: str) -> None:
+            if not ok:
+                raise ValueError(f"{key} must be {rule}, got {getattr(self, key)!r}")
+
+        for key in ("width_px", "height_px"):
+            v = getattr(self, key)
+            need(isinstance(v, int) and not isinstance(v, bool) and 8 <= v <= 8192, key, "an integer in [8, 8192]")
+        for key in self.__dataclass_fields__:
+            need(math.isfinite(getattr(self, key)), key, "finite")
+        need(self.fx_px > 0, "fx_px", "> 0")
+        need(self.fy_px > 0, "fy_px", "> 0")
+        need(0 < self.depth_min_m < self.depth_max_m <= 65.0, "depth_min_m", "in (0, depth_max_m), depth_max_m <= 65")
+        need(self.rate_hz > 0, "rate_hz", "> 0")
+        for key in ("rgb_noise_std", "depth_noise_std0_m", "depth_noise_std_per_m"):
+            need(getattr(self, key) >= 0, key, ">= 0")
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
+
+    def depth_noise_std_m(self, z_m):
+        """Std of the depth noise at range z_m (m), the documented L515-like model."""
+        return self.depth_noise_std0_m + self.depth_noise_std_per_m * np.asarray(z_m)
+
+
+class _BoxModel:
+    """Geometry and top-face texture pyramid of one ground robot (built once)."""
+
+    # faces as corner indices into corners_o (the sides, then the top) and their outward normals
+    FACES = ((0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7), (4, 5, 6, 7))
+    NORMALS_O = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
+    TOP = 4
+
+    def __init__(self, robot: GroundRobot) -> None:
+        l, w, h = robot.size_m
+        xs, ys = np.array([l, l, -l, -l]) / 2, np.array([-w, w, w, -w]) / 2
+        self.corners_o = np.concatenate([np.stack([xs, ys, np.zeros(4)], 1), np.stack([xs, ys, np.full(4, h)], 1)])
+        self.robot = robot
+        self.colour = np.asarray(robot.colour_rgb, dtype=float)
+        self.top_pyramid = _top_texture_pyramid(robot)
+
+
+def _top_texture_pyramid(robot: GroundRobot) -> list[np.ndarray]:
+    """Top face image (RGB), rows front (+x) to back, columns left (+y) to right: white, with the tag
+    centred (the white margin is the tag's quiet zone); halved per pyramid level."""
+    l, w, _ = robot.size_m
+    tag = robot.tag
+    hp, wp = int(round(l * _TOP_PX_PER_M)), int(round(w * _TOP_PX_PER_M))
+    top = np.full((hp, wp, 3), 255, np.uint8)
+    side = int(round(tag.size_m * _TOP_PX_PER_M))
+    r0, c0 = (hp - side) // 2, (wp - side) // 2
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, tag.dictionary))
+    top[r0 : r0 + side, c0 : c0 + side] = cv2.aruco.generateImageMarker(d, tag.id, side, borderBits=1)[:, :, None]
+    levels = [top]
+    while min(levels[-1].shape[:2]) > 16:
+        levels.append(cv2.pyrDown(levels[-1]))
+    return levels
+
+
+class Camera:
+    """Renders RGB (uint8, R,G,B order) and depth (uint16 mm) of ``world`` and ``objects`` from a camera pose."""
+
+    def __init__(
+        self,
+        spec: CameraSpec,
+        world: World,
+        objects: Sequence[GroundRobot] = (),
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        self.spec = spec
+        self.world = world
+        self._boxes = [_BoxModel(o) for o in objects]
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        W, H = spec.width_px, spec.height_px
+        self._a = ((np.arange(W) - spec.cx_px) / spec.fx_px).astype(np.float32)  # x/z of each column
+        self._b = ((np.arange(H) - spec.cy_px) / spec.fy_px).astype(np.float32)  # y/z of each row
+        self._K = spec.K
+        n = H * W
+        rgb_noise = np.round(self.rng.normal(0.0, spec.rgb_noise_std, 6 * n))
+        self._rgb_pos = np.clip(rgb_noise, 0, 255).astype(np.uint8)
+        self._rgb_neg = np.clip(-rgb_noise, 0, 255).astype(np.uint8)
+        self._depth_bank = self.rng.standard_normal(2 * n, dtype=np.float32)
+
+    @property
+    def objects(self) -> list[GroundRobot]:
+        return [b.robot for b in self._boxes]
+
+    # -- geometry ------------------------------------------------------------------------------
+
+    def project(self, points_w_m, p_w_m, R_w_c) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates (N, 2) and optical-axis depth z (N,) of world points (N, 3); z <= 0 is behind."""
+        pts = np.atleast_2d(np.asarray(points_w_m, dtype=float))
+        R_cv_w = (np.asarray(R_w_c, dtype=float) @ R_C_CV).T
+        X = (pts - np.asarray(p_w_m, dtype=float)) @ R_cv_w.T
+        z = X[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.spec.fx_px * X[:, 0] / z + self.spec.cx_px
+            v = self.spec.fy_px * X[:, 1] / z + self.spec.cy_px
+        uv = np.stack([u, v], 1)
+        return uv, z
+
+    # -- rendering -----------------------------------------------------------------------------
+
+    def render(self, p_w_m, R_w_c, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Noisy frame at time t_s: (rgb uint8 (H, W, 3) in R, G, B order, depth uint16 (H, W) in mm, 0 = invalid)."""
+        rgb, z = self.render_clean(p_w_m, R_w_c, t_s)
+        return self._add_rgb_noise(rgb), self._depth_to_mm(z)
+
+    def render_clean(self, p_w_m, R_w_c, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free frame: rgb uint8 (H, W, 3) and true depth float32 (H, W) in m (inf = nothing, <= 0 never)."""
+        p = np.asarray(p_w_m, dtype=float).reshape(3)
+        R_w_c = np.asarray(R_w_c, dtype=float).reshape(3, 3)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(R_w_c)) and math.isfinite(t_s)):
+            raise ValueError("camera pose and time must be finite")
+        if abs(np.linalg.det(R_w_c) - 1.0) > 1e-3 or np.abs(R_w_c.T @ R_w_c - np.eye(3)).max() > 1e-3:
+            raise ValueError("R_w_c must be a rotation matrix")
+        W, H = self.spec.width_px, self.spec.height_px
+        R_w_cv = R_w_c @ R_C_CV
+        R_cv_w = R_w_cv.T
+        if p[2] <= 1e-3:  # camera at or below the ground: nothing to see
+            return np.zeros((H, W, 3), np.uint8), np.full((H, W), np.inf, np.float32)
+        z = self._ground_depth(R_w_cv, p[2])
+        rgb = cv2.cvtColor(self._ground_image(R_cv_w, p, z), cv2.COLOR_GRAY2RGB)
+        sky = self._sky_polygon(R_w_cv)
+        if sky is not None:
+            cv2.fillConvexPoly(rgb, sky, SKY_RGB, lineType=cv2.LINE_8, shift=4)
+        for box in self._boxes:
+            self._draw_box(box, R_cv_w, p, t_s, rgb, z)
+        return rgb, z
+
+    def _ground_image(self, R_cv_w: np.ndarray, p: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Grey ground image: the texture warped by the plane's homography, from the texture pyramid
+        level that gives 1-2 texels per pixel, chosen per band of rows (nearest mip, against aliasing)."""
+        t = -R_cv_w @ p
+        H_world_to_img = self._K @ np.column_stack([R_cv_w[:, 0], R_cv_w[:, 1], t])
+        H_img_to_tex = np.linalg.inv(H_world_to_img @ self.world.texture_to_world)
+        W, H = self.spec.width_px, self.spec.height_px
+        levels = self.world.pyramid or (self.world.texture,)
+        # texels per pixel along the ray's slant at the nearest point of each row: r^2 / (f h m)
+        z_near = z.min(axis=1).astype(float)
+        r2 = z_near**2 * (1.0 + self._b.astype(float) ** 2)
+        with np.errstate(invalid="ignore", over="ignore"):
+            fp = r2 / (self.spec.fy_px * p[2] * self.world.layout.m_per_px)
+        lvl = np.where(np.isfinite(fp), np.floor(np.log2(np.maximum(fp, 1.0))), len(levels) - 1)
+        lvl = np.clip(lvl, 0, len(levels) - 1).astype(int)
+        out = np.empty((H, W), np.uint8)
+        starts = np.flatnonzero(np.diff(lvl, prepend=-1))
+        for v0, v1 in zip(starts, [*starts[1:], H]):
+            k = int(lvl[v0])
+            s = 0.5**k  # level-0 texel x -> level-k texel (x + 0.5) s - 0.5
+            M = np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5], [0.0, 0.0, 1.0]]) @ H_img_to_tex
+            M = M @ np.array([[1.0, 0.0, 0.0], [0.0, 1.0, float(v0)], [0.0, 0.0, 1.0]])  # band row -> image row
+            cv2.warpPerspective(
+                levels[k], M, (W, int(v1 - v0)), dst=out[v0:v1],
+                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=WHITE,
+            )  # fmt: skip
+        return out
+
+    def _ground_depth(self, R_w_cv: np.ndarray, height_m: float) -> np.ndarray:
+        """Optical-axis depth of the plane z = 0 along each pixel's ray; inf where the ray misses it."""
+        r = R_w_cv[2].astype(np.float32)  # world-z component of the ray (a, b, 1)
+        den = r[0] * self._a[None, :] + (r[1] * self._b + r[2])[:, None]
+        with np.errstate(divide="ignore"):
+            z = np.float32(-height_m) / den
+        z[den >= 0] = np.inf
+        return z
+
+    def _sky_polygon(self, R_w_cv: np.ndarray) -> np.ndarray | None:
+        """Image region whose rays do not descend (r . d >= 0), as a polygon in 1/16 px, or None."""
+        r = R_w_cv[2]
+        W, H = self.spec.width_px, self.spec.height_px
+        ku, kv = r[0] / self.spec.fx_px, r[1] / self.spec.fy_px
+        k0 = r[2] - ku * self.spec.cx_px - kv * self.spec.cy_px
+
+        def f(u, v):  # r . ((u - cx) / fx, (v - cy) / fy, 1), affine in (u, v)
+            return ku * u + kv * v + k0
+
+        rect = [(-0.5, -0.5), (W - 0.5, -0.5), (W - 0.5, H - 0.5), (-0.5, H - 0.5)]
+        poly = _clip_polygon(rect, f)
+        if len(poly) < 3:
+            return None
+        return np.round(np.asarray(poly) * 16).astype(np.int32)
+
+    def _draw_box(self, box: _BoxModel, R_cv_w: np.ndarray, p_w_m: np.ndarray, t_s: float, rgb, z) -> None:
+        """Draw one box robot into rgb / z in place (visible faces, depth-tested against z)."""
+        robot = box.robot
+        yaw = robot.yaw_rad(t_s)
+        R_w_o = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+        base_w = robot.position_w_m(t_s) - np.array([0.0, 0.0, robot.height_m / 2])
+        corners_w = base_w + box.corners_o @ R_w_o.T
+        corners_cv = (corners_w - p_w_m) @ R_cv_w.T
+        if np.all(corners_cv[:, 2] < _NEAR_M):
+            return
+        if np.all(corners_cv[:, 2] > _NEAR_M):  # wholly in front: cull if wholly outside the image
+            uv_all = corners_cv[:, :2] / corners_cv[:, 2:] @ self._K[:2, :2].T + self._K[:2, 2]
+            size = np.array([self.spec.width_px, self.spec.height_px])
+            if np.any(np.all(uv_all < 0, axis=0)) or np.any(np.all(uv_all > size, axis=0)):
+                return
+        normals_w = _BoxModel.NORMALS_O @ R_w_o.T
+        for k, face in enumerate(_BoxModel.FACES):
+            n_w = normals_w[k]
+            if n_w @ (p_w_m - corners_w[face[0]]) <= 1e-9:
+                continue  # back face
+            fcv = corners_cv[list(face)]
+            if np.all(fcv[:, 2] >= _NEAR_M):
+                P = fcv
+            else:
+                P = np.asarray(_clip_polygon([tuple(x) for x in fcv], lambda *X: X[2] - _NEAR_M))
+                if len(P) < 3:
+                    continue
+            uv = self._K[:2, :2] @ (P[:, :2] / P[:, 2:]).T + self._K[:2, 2:3]
+            u0, v0 = np.floor(uv.min(axis=1)).astype(int)
+            u1, v1 = np.ceil(uv.max(axis=1)).astype(int) + 1
+            u0, v0 = max(u0, 0), max(v0, 0)
+            u1, v1 = min(u1, self.spec.width_px), min(v1, self.spec.height_px)
+            if u0 >= u1 or v0 >= v1:
+                continue
+            # per pixel: the ray's hit on the face plane, in face coordinates (s, t) along its two edges;
+            # the pixel shows this face where the hit lies inside the rectangle and nearer than what is there
+            n_cv = R_cv_w @ n_w
+            o, e_s, e_t = fcv[0], fcv[1] - fcv[0], fcv[3] - fcv[0]
+            a, b = self._a[None, u0:u1].astype(float), self._b[v0:v1, None].astype(float)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                zf = float(n_cv @ o) / (n_cv[0] * a + n_cv[1] * b + n_cv[2])
+                rel = (zf * a - o[0], zf * b - o[1], zf - o[2])
+                fs = (rel[0] * e_s[0] + rel[1] * e_s[1] + rel[2] * e_s[2]) / (e_s @ e_s)
+                ft = (rel[0] * e_t[0] + rel[1] * e_t[1] + rel[2] * e_t[2]) / (e_t @ e_t)
+                inside = (zf > 0) & (fs >= 0) & (fs <= 1) & (ft >= 0) & (ft <= 1)
+            zf = zf.astype(np.float32)
+            z_roi = z[v0:v1, u0:u1]
+            upd = inside & (zf < z_roi)
+            if not upd.any():
+                continue
+            rgb_roi = rgb[v0:v1, u0:u1]
+            if k == _BoxModel.TOP:
+                rgb_roi[upd] = self._top_face_image(box, fcv, (u0, v0, u1, v1))[upd]
+            else:
+                shade = 0.55 + 0.45 * max(0.0, float(n_w @ _LIGHT_W))
+                rgb_roi[upd] = np.clip(box.colour * shade, 0, 255).astype(np.uint8)
+            z_roi[upd] = zf[upd]
+
+    def _top_face_image(self, box: _BoxModel, face_cv: np.ndarray, roi) -> np.ndarray:
+        """The top-face texture warped into the ROI (u0, v0, u1, v1) by the face plane's exact homography.
+
+        ``face_cv`` = top corners 4, 5, 6, 7 = body (+x -y), (+x +y), (-x +y), (-x -y) in the OpenCV
+        frame. Texture origin at corner 5 (front left), columns toward -y, rows toward -x, so that
+        seen from above with the front up the tag is not mirrored.
+        """
+        u0, v0, u1, v1 = roi
+        o, e_u, e_v = face_cv[1], face_cv[0] - face_cv[1], face_cv[2] - face_cv[1]
+        levels = box.top_pyramid
+        # the pyramid level with 1-2 texels per image pixel (less aliasing far away)
+        px_per_m = self.spec.fx_px / max(float(np.mean(face_cv[:, 2])), _NEAR_M)
+        level = int(np.clip(np.floor(np.log2(max(_TOP_PX_PER_M / px_per_m, 1.0))), 0, len(levels) - 1))
+        tex = levels[level]
+        lh, lw = tex.shape[:2]
+        # texel centre (s, t) -> o + (s + 0.5) / lw e_u + (t + 0.5) / lh e_v  -> image via K
+        M = np.column_stack([e_u / lw, e_v / lh, o + 0.5 * e_u / lw + 0.5 * e_v / lh])
+        H_tex_to_roi = np.array([[1.0, 0.0, -u0], [0.0, 1.0, -v0], [0.0, 0.0, 1.0]]) @ self._K @ M
+        return cv2.warpPerspective(
+            tex, np.linalg.inv(H_tex_to_roi), (u1 - u0, v1 - v0),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE,
+        )  # fmt: skip
+
+    # -- noise ---------------------------------------------------------------------------------
+
+    def _add_rgb_noise(self, rgb: np.ndarray) -> np.ndarray:
+        if self.spec.rgb_noise_std == 0:
+            return rgb
+        n = rgb.size
+        off = int(self.rng.integers(0, self._rgb_pos.size - n))
+        # saturate(rgb + noise) as two saturating uint8 ops: per element only one of pos / neg is non-zero
+        out = cv2.add(rgb, self._rgb_pos[off : off + n].reshape(rgb.shape))
+        return cv2.subtract(out, self._rgb_neg[off : off + n].reshape(rgb.shape), dst=out)
+
+    def _depth_to_mm(self, z_m: np.ndarray) -> np.ndarray:
+        s = self.spec
+        n = z_m.size
+        off = int(self.rng.integers(0, self._depth_bank.size - n))
+        noise = self._depth_bank[off : off + n].reshape(z_m.shape)
+        # zn = z + (std0 + k z) n; inf (nothing) stays inf or becomes NaN, both fail the range test
+        zn = cv2.scaleAdd(cv2.multiply(z_m, noise), s.depth_noise_std_per_m, z_m)
+        zn = cv2.scaleAdd(noise, s.depth_noise_std0_m, zn)
+        valid = cv2.inRange(zn, s.depth_min_m, s.depth_max_m)
+        out = np.zeros(z_m.shape, np.uint16)
+        cv2.copyTo(cv2.multiply(zn, 1000.0, dtype=cv2.CV_16U), valid, out)  # rounds to whole mm
+        return out
+
+
+def _clip_polygon(poly, f) -> list[tuple[float, ...]]:
+    """Sutherland-Hodgman clip of a convex polygon (list of points) to the half-space f(*point) >= 0 (f affine)."""
+    out = []
+    n = len(poly)
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        fa, fb = f(*a), f(*b)
+        if fa >= 0:
+            out.append(tuple(a))
+        if (fa >= 0) != (fb >= 0):
+            s = fa / (fa - fb)
+            out.append(tuple(np.asarray(a) + s * (np.asarray(b) - np.asarray(a))))
+    return out

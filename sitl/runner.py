@@ -1,0 +1,209 @@
+"""Real-time SITL loop: vehicle physics + autopilot, MAVLink server, camera server, ground-truth log.
+
+``SitlRunner(options).run(stop_event)`` advances the simulated clock at ``speed`` times the wall
+clock, in control steps of the vehicle (4 ms), services MAVLink after every step, renders and
+publishes camera frames at the scenario's camera rate, and writes ground truth. It returns when the
+duration is reached or ``stop_event`` is set; ``close()`` releases every socket and file.
+
+Ground-truth log: JSON Lines, one object per sample (``log_rate_hz``), world ENU / body FLU:
+``{"t_s", "pos_w_m", "q_wb", "vel_w_m_s", "omega_b_rad_s", "gimbal_rad", "cam_pos_w_m", "R_w_c",
+"object_pos_w_m", "mode", "armed", "landed_state"}``; the first line is a header
+``{"header": {...}}`` naming the scenario, airframe, gimbal axes and seed. ``object_pos_w_m`` is
+null without a scenario.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import select
+import threading
+import time
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+
+from sitl.airframe import load_airframe
+from sitl.mavlink_server import MavlinkServer
+from sitl.vehicle import SimVehicle
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENDPOINTS = ("udpout:127.0.0.1:14540", "udpout:127.0.0.1:14550")
+MAX_LAG_S = 0.25  # s of simulated time behind the wall clock before the loop slips instead of catching up
+
+
+class RunStatus(Enum):
+    DURATION = "duration reached"
+    STOPPED = "stopped"
+
+
+@dataclass
+class RunnerOptions:
+    """Everything the runner needs; defaults are PX4 SITL's ports and real time."""
+
+    scenario: str | None = "ellipse"  # bundled name or file path; None = no world, object or camera
+    airframe: str | None = None  # airframe YAML path or bundled name; None = sitl/airframes/default.yaml
+    endpoints: tuple[str, ...] = DEFAULT_ENDPOINTS
+    speed: float = 1.0  # simulated seconds per wall-clock second
+    duration_s: float | None = None  # None = the scenario's duration (or until stopped without a scenario)
+    log_path: Path | None = None
+    log_rate_hz: float = 50.0
+    seed: int | None = None  # None = the scenario's seed (0 without one)
+    camera: bool = True
+    camera_port: int = 5600
+    camera_unix_path: str | None = None
+    sysid: int = 1
+
+
+class SitlRunner:
+    def __init__(self, options: RunnerOptions) -> None:
+        if not options.speed > 0:
+            raise ValueError(f"speed must be > 0, got {options.speed}")
+        self.opt = options
+        self.scenario = None
+        if options.scenario is not None:
+            from sitl.scenario import load_scenario
+
+            self.scenario = load_scenario(options.scenario)
+        self.airframe = load_airframe(options.airframe)
+        seed = options.seed if options.seed is not None else (self.scenario.seed if self.scenario else 0)
+        self.seed = int(seed)
+        rng = np.random.default_rng(self.seed)
+        start, yaw = (0.0, 0.0, 0.0), 0.0
+        if self.scenario is not None:
+            start, yaw = self.scenario.vehicle_position_w_m, self.scenario.vehicle_yaw_rad
+        in_air = start[2] > self.airframe.ground_clearance_m + 0.05
+        self.vehicle = SimVehicle(self.airframe, rng=rng, start_pos_w_m=start, start_yaw_rad=yaw, in_air=in_air)
+        self.duration_s = options.duration_s
+        if self.duration_s is None and self.scenario is not None:
+            self.duration_s = self.scenario.duration_s
+        self.camera = self.camera_server = None
+        self.mavlink: MavlinkServer | None = None
+        self._log = None
+        try:
+            self.mavlink = MavlinkServer(self.vehicle, options.endpoints, sysid=options.sysid)
+            if self.scenario is not None and options.camera:
+                from sitl.camera_server import CameraServer
+
+                self.camera = self.scenario.make_camera(np.random.default_rng(self.seed + 1))
+                spec = self.camera.spec
+                self.camera_server = CameraServer(
+                    spec.fx_px, spec.fy_px, spec.cx_px, spec.cy_px,
+                    port=options.camera_port, unix_path=options.camera_unix_path,
+                ).start()  # fmt: skip
+            if options.log_path is not None:
+                Path(options.log_path).parent.mkdir(parents=True, exist_ok=True)
+                self._log = open(options.log_path, "w")  # noqa: SIM115 - closed in close()
+                self._write_header()
+        except Exception:
+            self.close()
+            raise
+        self.overruns = 0
+        self.frames = 0
+
+    # ------------------------------------------------------------------ log
+    def _write_header(self) -> None:
+        af = self.airframe
+        header = {
+            "scenario": self.scenario.name if self.scenario else None,
+            "airframe": af.name,
+            "gimbal_axes": list(af.gimbal.axes),
+            "seed": self.seed,
+            "frames": "world ENU, body FLU, camera C (optical axis +x); q = (w, x, y, z)",
+        }
+        self._log.write(json.dumps({"header": header}) + "\n")
+
+    def ground_truth(self) -> dict:
+        """One ground-truth sample now (world ENU / body FLU)."""
+        v = self.vehicle
+        t = v.t_s
+        obj = self.scenario.robot.position_w_m(t).tolist() if self.scenario is not None else None
+        return {
+            "t_s": round(t, 6),
+            "pos_w_m": v.pos_w_m.tolist(),
+            "q_wb": v.q_wb.tolist(),
+            "vel_w_m_s": v.vel_w_m_s.tolist(),
+            "omega_b_rad_s": v.omega_b_rad_s.tolist(),
+            "gimbal_rad": v.gimbal_angles_rad.tolist(),
+            "cam_pos_w_m": v.cam_pos_w_m.tolist(),
+            "R_w_c": v.R_w_c.tolist(),
+            "object_pos_w_m": obj,
+            "mode": v.mode,
+            "armed": v.armed,
+            "landed_state": int(v.autopilot.landed_state),
+        }
+
+    # ------------------------------------------------------------------ loop
+    def run(self, stop: threading.Event | None = None) -> RunStatus:
+        """Run until the duration is reached or ``stop`` is set."""
+        stop = stop if stop is not None else threading.Event()
+        v, mav = self.vehicle, self.mavlink
+        speed = self.opt.speed
+        step_s = v.control_dt_s
+        frame_dt = 1.0 / self.camera.spec.rate_hz if self.camera is not None else None
+        log_dt = 1.0 / self.opt.log_rate_hz if self._log is not None and self.opt.log_rate_hz > 0 else None
+        next_frame = v.t_s
+        next_log = v.t_s
+        sim0, wall0 = v.t_s, time.monotonic()
+        socks = mav.sockets()
+        mav.service()
+        while not stop.is_set():
+            if self.duration_s is not None and v.t_s >= self.duration_s - 1e-9:
+                return RunStatus.DURATION
+            target = sim0 + (time.monotonic() - wall0) * speed
+            if target - v.t_s > MAX_LAG_S:  # too slow to keep up: slip the clock instead of spiralling
+                self.overruns += 1
+                sim0, wall0 = v.t_s, time.monotonic()
+                target = v.t_s
+            while v.t_s + step_s <= target + 1e-9:
+                v.step(step_s)
+                mav.service()
+                if log_dt is not None and v.t_s + 1e-9 >= next_log:
+                    self._log.write(json.dumps(self.ground_truth()) + "\n")
+                    next_log += log_dt
+                if self.duration_s is not None and v.t_s >= self.duration_s - 1e-9:
+                    break
+            if frame_dt is not None and v.t_s + 1e-9 >= next_frame:
+                rgb, depth = self.camera.render(v.cam_pos_w_m, v.R_w_c, v.t_s)
+                self.camera_server.publish(v.t_s, rgb, depth)
+                self.frames += 1
+                next_frame += frame_dt
+                if next_frame < v.t_s:
+                    next_frame = v.t_s + frame_dt
+            wake = (v.t_s + step_s - sim0) / speed + wall0
+            timeout = max(0.0, wake - time.monotonic())
+            if timeout > 0:
+                r, _, _ = select.select(socks, [], [], min(timeout, 0.05))
+                if r:
+                    mav.service()
+        return RunStatus.STOPPED
+
+    def close(self) -> None:
+        if self.mavlink is not None:
+            self.mavlink.close()
+            self.mavlink = None
+        if self.camera_server is not None:
+            self.camera_server.close()
+            self.camera_server = None
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    def __enter__(self) -> SitlRunner:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def start_in_thread(options: RunnerOptions) -> tuple[SitlRunner, threading.Thread, threading.Event]:
+    """Build a runner and run it in a daemon thread (for tests and tools). Stop with ``event.set()``,
+    then ``thread.join()`` and ``runner.close()``."""
+    runner = SitlRunner(options)
+    stop = threading.Event()
+    th = threading.Thread(target=runner.run, args=(stop,), name="sitl-runner", daemon=True)
+    th.start()
+    return runner, th, stop
