@@ -134,6 +134,7 @@ class ObjectEstimatorConfig(_Section):
 
     process_noise_m2_s: Pos
     initial_var_m2: Pos
+    noise_correlation_s: NonNeg
     predictor_accel_noise_m2_s3: Pos
     predictor_initial_vel_var_m2_s2: Pos
     gate_chi2: Pos
@@ -156,6 +157,8 @@ class OtMpcConfig(_Section):
     d_max_m: Pos
     z_min_m: Finite
     z_max_m: Finite
+    d_slack_weight: Pos
+    integrator_substeps: PosInt
     mode: Literal["rti", "converge"]
     max_iter: PosInt
     codegen: bool
@@ -195,6 +198,9 @@ class SlMpcConfig(_Section):
     max_tilt_rad: Annotated[float, Field(gt=0.0, lt=math.pi / 2)]
     body_rate_max_rad_s: PosVec3
     thrust_min_n: NonNeg
+    attitude_lookahead_s: PosVec3
+    gimbal_lookahead_s: Pos
+    qp_solver: Literal["daqp", "qpoases", "qrqp"]
     mode: Literal["rti", "converge"]
     max_iter: PosInt
     codegen: bool
@@ -225,16 +231,20 @@ class PerceptionConfig(_Section):
     aruco_id: Annotated[int, Field(ge=0)]
     colour_hsv_low: tuple[int, int, int]
     colour_hsv_high: tuple[int, int, int]
-    object_height_m: NonNeg
+    object_centre_below_top_m: NonNeg
+    object_radius_m: Pos
     max_corners: PosInt
     corner_quality: Prob
     corner_min_distance_px: Pos
+    corner_min_eigenvalue: NonNeg
     map_voxel_m: Pos
     map_max_features: PosInt
     map_max_age_s: Pos
     vo_min_inliers: PosInt
     vo_ransac_reproj_px: Pos
     vo_keyframe_min_tracked: PosInt
+    vo_attitude_prior_std_rad: tuple[Pos, Pos]
+    vo_lost_pos_psd_m2_s: Pos
     frame_timeout_s: Pos
 
 

@@ -16,7 +16,16 @@ import numpy as np
 from ..config import Config
 
 #: entry name -> "module:function"
-ENTRIES: dict[str, str] = {}
+ENTRIES: dict[str, str] = {
+    "sitl_camera": "slot_companion.evaluation.sitl_bench:camera",
+    "sitl_physics": "slot_companion.evaluation.sitl_bench:physics",
+    "ot_mpc": "slot_companion.planning.ot_mpc:bench",
+    "sl_mpc": "slot_companion.planning.sl_mpc:bench",
+    "view_planner": "slot_companion.planning.view_planner:bench",
+    "pampc": "slot_companion.planning.pampc:bench",
+    "cycle": "slot_companion.planning.sl_mpc:bench_cycle",
+    "perception": "slot_companion.evaluation.perception_bench:perception",
+}
 
 
 def timing_summary(samples_s: Iterable[float]) -> dict:

@@ -1,0 +1,142 @@
+"""ODOMETRY / VISION_POSITION_ESTIMATE from a VO estimate: frames, covariance order, packed round trip."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from slot_companion.estimation.state_source import NavState, select_nav_state
+from slot_companion.estimation.visual_odometry import VoEstimate
+from slot_companion.geometry import (
+    T_NED_ENU,
+    euler_to_rot,
+    gimbal_rotation,
+    quat_from_axis_angle,
+    quat_to_rot,
+    rot_enu_flu_to_ned_frd,
+    rot_to_euler,
+    rot_to_quat,
+)
+from slot_companion.mavlink.vision_messages import (
+    from_upper_triangle,
+    odometry_message,
+    pose_to_ned_frd,
+    upper_triangle,
+    vision_position_estimate_message,
+    vo_messages,
+)
+
+
+def _round_trip(msg):
+    """Pack with one MAVLink instance, parse the bytes with another."""
+    tx = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+    rx = mavlink2.MAVLink(None)
+    buf = msg.pack(tx)
+    out = rx.parse_buffer(buf)
+    assert out is not None and len(out) == 1
+    return out[0]
+
+
+def _cov(rng):
+    A = rng.normal(size=(6, 6)) * np.array([0.05, 0.05, 0.05, 0.01, 0.01, 0.02])
+    return A @ A.T + 1e-6 * np.eye(6)
+
+
+def test_odometry_round_trip_enu_flu_to_ned_frd():
+    rng = np.random.default_rng(0)
+    p_enu = np.array([1.0, 2.0, 1.5])
+    R_w_b = euler_to_rot(0.1, -0.2, 0.7)
+    v_enu = np.array([0.3, -0.2, 0.1])
+    cov = _cov(rng)
+    msg = _round_trip(odometry_message(123456789, p_enu, R_w_b, cov, v_enu, 0.01 * np.eye(3), 3, 80))
+    assert msg.get_type() == "ODOMETRY"
+    assert msg.frame_id == mavlink2.MAV_FRAME_LOCAL_NED and msg.child_frame_id == mavlink2.MAV_FRAME_BODY_FRD
+    assert np.allclose([msg.x, msg.y, msg.z], [2.0, 1.0, -1.5], atol=1e-6)  # NED = (north, east, down)
+    R_nf = quat_to_rot(np.array(msg.q))
+    assert np.allclose(R_nf, rot_enu_flu_to_ned_frd(R_w_b), atol=1e-6)
+    v_frd = np.array([msg.vx, msg.vy, msg.vz])
+    assert np.allclose(R_nf @ v_frd, T_NED_ENU @ v_enu, atol=1e-6)  # body FRD velocity
+    assert all(math.isnan(x) for x in (msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+    assert msg.reset_counter == 3 and msg.quality == 80
+    assert msg.estimator_type == mavlink2.MAV_ESTIMATOR_TYPE_VIO
+    # position block of the covariance is T cov T^T, row-major upper triangle (x, y, z, roll, pitch, yaw)
+    c = from_upper_triangle(msg.pose_covariance)
+    assert np.allclose(c[:3, :3], T_NED_ENU @ cov[:3, :3] @ T_NED_ENU.T, rtol=1e-5, atol=1e-10)
+    assert np.allclose(from_upper_triangle(upper_triangle(cov)), cov)
+    assert np.allclose(from_upper_triangle(msg.velocity_covariance)[:3, :3].trace(), 0.03, rtol=1e-5)
+
+
+def test_attitude_covariance_maps_world_small_angles_to_euler_angles():
+    """Perturb R_w_b by small world-frame angles: the Euler angles of R_NED^FRD move by J dtheta."""
+    R_w_b = euler_to_rot(0.2, 0.3, -1.0)
+    eps = 1e-6
+    _, _, rpy0, _ = pose_to_ned_frd(np.zeros(3), R_w_b, np.eye(6))
+    J = np.zeros((3, 3))
+    for i in range(3):
+        d = np.zeros(3)
+        d[i] = eps
+        Rp = quat_to_rot(quat_from_axis_angle(d, eps)) @ R_w_b
+        _, _, rpy, _ = pose_to_ned_frd(np.zeros(3), Rp, np.eye(6))
+        J[:, i] = (rpy - rpy0) / eps
+    S = np.diag([1e-4, 4e-4, 9e-4])
+    cov = np.zeros((6, 6))
+    cov[3:, 3:] = S
+    _, _, _, c = pose_to_ned_frd(np.zeros(3), R_w_b, cov)
+    assert np.allclose(c[3:, 3:], J @ S @ J.T, rtol=1e-4, atol=1e-12)
+    # a pure yaw uncertainty about world up is a pure MAVLink yaw uncertainty (NED down axis)
+    cov[3:, 3:] = np.diag([0, 0, 1e-4])
+    _, _, _, c = pose_to_ned_frd(np.zeros(3), euler_to_rot(0, 0, 0.4), cov)
+    assert c[5, 5] == pytest.approx(1e-4) and abs(c[3, 3]) < 1e-12 and abs(c[4, 4]) < 1e-12
+
+
+def test_vision_position_estimate_round_trip():
+    rng = np.random.default_rng(1)
+    R_w_b = euler_to_rot(-0.05, 0.1, 2.0)
+    cov = _cov(rng)
+    msg = _round_trip(vision_position_estimate_message(42, np.array([-1.0, 0.5, 2.0]), R_w_b, cov, 7))
+    assert msg.get_type() == "VISION_POSITION_ESTIMATE"
+    assert np.allclose([msg.x, msg.y, msg.z], [0.5, -1.0, -2.0], atol=1e-6)
+    assert np.allclose(euler_to_rot(msg.roll, msg.pitch, msg.yaw), rot_enu_flu_to_ned_frd(R_w_b), atol=1e-6)
+    assert np.allclose(rot_to_euler(rot_enu_flu_to_ned_frd(R_w_b)), [msg.roll, msg.pitch, msg.yaw], atol=1e-6)
+    assert msg.reset_counter == 7 and len(msg.covariance) == 21
+    with pytest.raises(ValueError, match="finite"):
+        vision_position_estimate_message(0, np.array([np.nan, 0, 0]), R_w_b, cov)
+
+
+def _vo(lost=False, t_s=1.0, v=(0.2, 0.0, 0.0)):
+    R_w_c = euler_to_rot(0, 0, 0.3) @ gimbal_rotation([0.6], ["tilt"])
+    return VoEstimate(
+        t_s=t_s, p_w_m=np.array([1.0, 1.0, 1.5]), R_w_c=R_w_c, v_w_m_s=None if v is None else np.array(v),
+        cov_6=1e-4 * np.eye(6), cov_v=1e-3 * np.eye(3), n_inliers=120, n_tracked=150, lost=lost,
+        reset_counter=2, keyframe_id=4, quality_pct=75, points_w_m=np.zeros((0, 3)),
+    )  # fmt: skip
+
+
+def test_vo_messages_use_the_body_attitude_and_skip_lost_estimates():
+    odo, vpe = vo_messages(_vo(), 1_000_000, [0.6], ["tilt"])
+    R_nf = quat_to_rot(np.array(_round_trip(odo).q))
+    assert np.allclose(R_nf, rot_enu_flu_to_ned_frd(euler_to_rot(0, 0, 0.3)), atol=1e-6)  # gimbal removed
+    assert _round_trip(vpe).reset_counter == 2
+    assert vo_messages(_vo(lost=True), 1_000_000, [0.6], ["tilt"]) == ()
+    msg = _round_trip(odometry_message(0, np.zeros(3), np.eye(3), np.eye(6) * 1e-4))
+    assert math.isnan(msg.vx) and math.isnan(msg.velocity_covariance[0])  # unknown velocity
+
+
+def test_state_source_selection():
+    ap = NavState(1.0, np.zeros(3), np.array([0.1, 0.0, 0.0]), rot_to_quat(euler_to_rot(0, 0, 0.3)))
+    s = select_nav_state("autopilot", 1.05, ap)
+    assert s.valid and s.source == "autopilot" and np.allclose(s.p_w_m, 0)
+    assert not select_nav_state("autopilot", 2.0, ap).valid  # stale
+    s = select_nav_state("vision", 1.1, ap, _vo())
+    assert s.valid and s.source == "vision"
+    assert np.allclose(s.p_w_m, [1.0 + 0.2 * 0.1, 1.0, 1.5])  # predicted to the control time
+    assert np.allclose(s.q_wb, ap.q_wb)  # attitude stays the autopilot's
+    assert not select_nav_state("vision", 1.1, ap, _vo(lost=True)).valid
+    assert not select_nav_state("vision", 1.1, ap, None).valid
+    assert not select_nav_state("vision", 3.0, ap, _vo()).valid
+    assert np.allclose(select_nav_state("vision", 1.1, ap, _vo(v=None)).v_w_m_s, ap.v_w_m_s)
+    with pytest.raises(ValueError):
+        select_nav_state("gps", 1.0, ap)
