@@ -59,16 +59,16 @@ ot_mpc:                           # OCP (11)
   d_max_m: 1.8                    # m, maximum vehicle-object distance [ours; same band for OT-MPC and naive]
   z_min_m: 0.8                    # m, lowest flight altitude [ours]
   z_max_m: 2.0                    # m, highest flight altitude [ours]
-  d_slack_weight: 1000.0          # m^-2, exact L1 penalty on the d^2 violation of the distance band (soft) [ours]
+  slack_weight: 1000.0            # exact L1 penalty on soft-band violations: per m^2 of d^2 (distance), per m (altitude) [ours]
   integrator_substeps: 2          # RK4 substeps per dt, at least; raised at build so that 2 q |S| h <= 1 ((7) gets stiff with white 30 Hz frames) [ours]
   mode: rti                       # rti = one SQP iteration per cycle [paper]; converge = iterate to convergence
   max_iter: 100                   # SQP iterations in converge mode [ours]
   codegen: false                  # compile the solver to C (cached on disk) [ours]
 
 view_planner:                     # COFEE information (12)-(14) and time-based RRT (15)
-  w_t: 10.0                       # weight of the object term w_T [ours; the paper: "rather large"]
+  w_t: 100.0                      # weight of the object term w_T: the object at ~2 m outweighs ~120 features at 2.5 m [ours; the paper: "rather large"; with 10 a textured floor pulled the object out of view in closed loop]
   vis_a: 10.0                     # steepness a of vis() in (14) [ours]
-  trace_min: 5.0e+4               # m^-2, required tr(I_k): object in view at ~2 m (w_T tr M_T ~ 2.5e4) + ~15 features at 3 m (tr M ~ 1.7e3 each) [ours]
+  trace_min: 2.5e+5               # m^-2, required tr(I_k): the object in view at ~2 m (w_T tr M_T ~ 2.4e5 at 2.1 m) plus some features (tr M ~ 2e3 each at 2.5 m) [ours]
   delta_max_rad: 0.15             # rad, max angle between consecutive views (sl_mpc.dt_s apart): 1.5 rad/s, below the yaw and gimbal rate limits [ours]
   time_budget_s: 0.004            # s per planning call (runs at runtime.view_planner_rate_hz) [ours]
   max_samples: 400                # views evaluated per call at most (the RRT's sample cap) [ours]

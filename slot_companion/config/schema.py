@@ -157,7 +157,7 @@ class OtMpcConfig(_Section):
     d_max_m: Pos
     z_min_m: Finite
     z_max_m: Finite
-    d_slack_weight: Pos
+    slack_weight: Pos
     integrator_substeps: PosInt
     mode: Literal["rti", "converge"]
     max_iter: PosInt

@@ -1,0 +1,621 @@
+"""SL-MPC: the whole-body NMPC (20) of quadrotor + gimbal, and the OCP builder it shares with PAMPC.
+
+One builder, :class:`WholeBodyOcp`, turns the model of ``quadrotor_model`` (RK4), a least-squares
+cost set and the bounds of (20) into a Gauss-Newton SQP, built once. Single shooting: the inputs
+u_0..u_{N-1} are the variables, the states their RK4 roll-out from the measured x_0 (the condensed
+QP of multiple shooting, as ACADO condenses for qpOASES). Each SQP step solves the dense QP with
+H = 2 J_r^T J_r (all inputs are regularised, so H > 0) by ``daqp`` (config ``qp_solver``; qpOASES
+was seen to abort with "TQ factorisation" and qrqp to report convergence on QPs whose solution broke
+a bound). The QP solver's own status is checked every step: a failed QP gives FAILED.
+``mode: rti`` takes one SQP step per call (real-time iteration, as the paper's ACADO setup), warm
+started from the previous inputs shifted by the elapsed time; ``mode: converge`` iterates (full
+Gauss-Newton steps) until the step is below ``CONVERGED_STEP`` or ``max_iter``, for reference.
+
+SL-MPC's cost set (18) + (19) + velocity damping, per stage k (all weights from ``sl_mpc``):
+  w_sl (1 - c_k . c_k*)          = || sqrt(w_sl / 2) (c_k - c_k*) ||^2  (c, c* unit)
+  (p - p*)^T W_pt (p - p*)       position tracking of the OT-MPC path
+  (v - v*)^T W_vel (v - v*)      velocity damping relative to the path's velocity
+  W_ur on [f_u - m g, M_u, alpha_g]  (thrust about hover, so the regulariser does not bias altitude)
+Bounds: |roll|, |pitch| <= max_tilt (exact polynomial form), body rates, gimbal angles and rates
+(k >= 1; x_0 is the measured state), thrust in [thrust_min, max_thrust], |M| <= max_moment,
+|alpha_g| <= accel_max.
+
+The setpoints for the autopilot are read off the plan ahead of t (the attitude loop must be told
+where the attitude should be, not where it is): roll and pitch at t + ``attitude_lookahead_s[0]``,
+yaw at t + ``[2]`` (~ 1 / the autopilot's attitude P gain per axis, so that its P loop commands the
+planned rate), gimbal angle and rate targets at t + ``gimbal_lookahead_s`` (~ 1 / the gimbal
+servo's gain). Thrust is u_0, normalized through the hover-thrust setting.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ..config import Config
+from ..geometry import quat_to_euler, quat_to_rot, rot_to_quat
+from .quadrotor_model import QuadrotorModel
+from .result import PlanResult, PlanStatus
+
+#: per-stage parameter row: p* (3, m), v* (3, m/s), c* (3, unit), p_T (3, m), v_T (3, m/s); world frame.
+REF_WIDTH = 15
+REF_POS, REF_VEL, REF_VIEW, REF_OBJ, REF_OBJ_VEL = (slice(i, i + 3) for i in range(0, 15, 3))
+
+#: options of the QP solvers (quiet, no exceptions: a failure is read from the solver's stats)
+QP_OPTIONS = {
+    "qpoases": {"printLevel": "none", "error_on_fail": False, "sparse": False},
+    "daqp": {"error_on_fail": False},
+    "qrqp": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
+}
+
+#: daqp's exit codes (its stats give only the number)
+DAQP_EXIT = {"1": "optimal", "2": "soft optimal", "-1": "infeasible", "-2": "cycling", "-3": "unbounded",
+             "-4": "iteration limit", "-5": "nonconvex", "-6": "overdetermined initial active set"}  # fmt: skip
+
+#: converge mode stops when the SQP step is below this (max abs entry: N, N m, rad/s^2)
+CONVERGED_STEP = 1e-6
+
+Residual = Callable[[ca.SX, ca.SX, ca.SX], ca.SX]
+TerminalResidual = Callable[[ca.SX, ca.SX], ca.SX]
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence C-level writes to stdout (file descriptor 1) for the duration."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+@dataclass(frozen=True)
+class OcpBounds:
+    """Box and tilt bounds of (20)."""
+
+    thrust_n: tuple[float, float]
+    moment_n_m: np.ndarray
+    gimbal_accel_rad_s2: np.ndarray
+    body_rate_rad_s: np.ndarray
+    gimbal_angle_rad: tuple[np.ndarray, np.ndarray]
+    gimbal_rate_rad_s: np.ndarray
+    max_tilt_rad: float
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> OcpBounds:
+        joints = cfg.gimbal.joints
+        return cls(
+            thrust_n=(cfg.sl_mpc.thrust_min_n, cfg.vehicle.max_thrust_n),
+            moment_n_m=np.array(cfg.vehicle.max_moment_n_m),
+            gimbal_accel_rad_s2=np.array([j.accel_max_rad_s2 for j in joints]),
+            body_rate_rad_s=np.array(cfg.sl_mpc.body_rate_max_rad_s),
+            gimbal_angle_rad=(np.array([j.min_rad for j in joints]), np.array([j.max_rad for j in joints])),
+            gimbal_rate_rad_s=np.array([j.rate_max_rad_s for j in joints]),
+            max_tilt_rad=cfg.sl_mpc.max_tilt_rad,
+        )
+
+
+def input_regulariser(model: QuadrotorModel, cfg: Config, u: ca.SX) -> ca.SX:
+    """sqrt(W_ur) [f_u - m g, M_u, alpha_g]: the actuator regulariser both cost sets use."""
+    s = cfg.sl_mpc
+    L = model.layout
+    hover = model.mass_kg * model.gravity_m_s2
+    return ca.vertcat(
+        np.sqrt(s.w_ur_thrust) * (u[L.thrust] - hover),
+        np.sqrt(np.array(s.w_ur_moment)) * u[L.moment],
+        np.sqrt(s.w_ur_gimbal) * u[L.gimbal_accel],
+    )
+
+
+def sl_mpc_cost(model: QuadrotorModel, cfg: Config) -> tuple[Residual, TerminalResidual]:
+    """Residuals of SL-MPC's cost (18), (19) + velocity damping, stage and terminal."""
+    s = cfg.sl_mpc
+    L = model.layout
+    w_pt, w_vel, w_sl = np.sqrt(np.array(s.w_pt)), np.sqrt(np.array(s.w_vel)), np.sqrt(0.5 * s.w_sl)
+
+    def terminal(x: ca.SX, ref: ca.SX) -> ca.SX:
+        return ca.vertcat(
+            w_sl * (model.view(x) - ref[REF_VIEW]),
+            w_pt * (x[L.pos] - ref[REF_POS]),
+            w_vel * (x[L.vel] - ref[REF_VEL]),
+        )
+
+    def stage(x: ca.SX, u: ca.SX, ref: ca.SX) -> ca.SX:
+        return ca.vertcat(terminal(x, ref), input_regulariser(model, cfg, u))
+
+    return stage, terminal
+
+
+class WholeBodyOcp:
+    """The OCP (20) for one cost set (single shooting), built once; ``solve`` per control cycle.
+
+    ``solve(x0, ref, elapsed_s)`` warm-starts from the previous solution shifted by ``elapsed_s``
+    (the time since the previous solve), runs one SQP iteration (``rti``) or up to ``max_iter``
+    (``converge``), and returns a :class:`PlanResult` whose ``extras`` carry the setpoints.
+    """
+
+    def __init__(
+        self,
+        model: QuadrotorModel,
+        cfg: Config,
+        horizon_steps: int,
+        dt_s: float,
+        stage_residual: Residual,
+        terminal_residual: TerminalResidual,
+        name: str,
+    ) -> None:
+        self.model, self.cfg, self.name = model, cfg, name
+        self.N, self.dt_s = int(horizon_steps), float(dt_s)
+        self.nx, self.nu = model.nx, model.nu
+        self.bounds = OcpBounds.from_config(cfg)
+        self.mode = cfg.sl_mpc.mode
+        N, nx, nu = self.N, self.nx, self.nu
+        L = model.layout
+
+        # single shooting (the condensed QP of multiple shooting, as ACADO + qpOASES): the inputs are
+        # the variables, the states are expressions of them and the measured state x_0 (a parameter)
+        x0_sym = ca.SX.sym("x0", nx)
+        U = ca.SX.sym("U", nu, N)
+        P = ca.SX.sym("P", REF_WIDTH, N + 1)
+        F = model.discrete(self.dt_s)
+        xs = [x0_sym]
+        residuals, g = [], []
+        for k in range(N):
+            residuals.append(stage_residual(xs[k], U[:, k], P[:, k]))
+            xs.append(F(xs[k], U[:, k]))
+        residuals.append(terminal_residual(xs[N], P[:, N]))
+        for k in range(1, N + 1):
+            x = xs[k]
+            g.append(ca.vertcat(x[L.rate], x[L.gimbal_angle], x[L.gimbal_rate]))
+            g.append(model.tilt_margins(x, self.bounds.max_tilt_rad))
+        w = ca.vec(U)
+        r = ca.vertcat(*residuals)
+        p = ca.vertcat(x0_sym, ca.vec(P))
+        g_all = ca.vertcat(*g)
+        self.n_residuals = r.numel()
+        self._rollout = ca.Function("rollout", [w, p], [ca.horzcat(*xs).T])
+
+        # Gauss-Newton QP of one SQP step in dw: min 1/2 dw' H dw + grad' dw, lbg <= g + A dw <= ubg,
+        # lbw <= w + dw <= ubw, with H = 2 J_r' J_r, grad = 2 J_r' r, A = dg/dw
+        Jr = ca.jacobian(r, w)
+        A = ca.jacobian(g_all, w)
+        # J_r' J_r is formed in numpy (dense 50 x 50): as an SX expression it is far slower to evaluate
+        self._qp_data = ca.Function(f"{name}_qp_data", [w, p], [r, Jr, g_all, A], ["w", "p"], ["r", "Jr", "g", "A"])
+        self.codegen_used, self.codegen_message = False, "codegen off"
+        if cfg.sl_mpc.codegen:
+            self._qp_data, self.codegen_used, self.codegen_message = compile_cached(self._qp_data)
+        with _quiet_stdout():  # qpOASES prints its licence banner when it is instantiated
+            self.qpsol = ca.conic(
+                f"{name}_qp", cfg.sl_mpc.qp_solver, {"h": ca.Sparsity.dense(w.numel(), w.numel()), "a": A.sparsity()},
+                QP_OPTIONS[cfg.sl_mpc.qp_solver],
+            )  # fmt: skip
+        self.max_iter = 1 if self.mode == "rti" else cfg.sl_mpc.max_iter
+
+        # constraint bounds per stage k = 1..N: body rates, gimbal angles and rates, tilt margins <= 0
+        b = self.bounds
+        lbg_k = np.concatenate([-b.body_rate_rad_s, b.gimbal_angle_rad[0], -b.gimbal_rate_rad_s, -np.inf * np.ones(4)])
+        ubg_k = np.concatenate([b.body_rate_rad_s, b.gimbal_angle_rad[1], b.gimbal_rate_rad_s, np.zeros(4)])
+        self._lbg, self._ubg = np.tile(lbg_k, N), np.tile(ubg_k, N)
+        u_lb = np.concatenate([[b.thrust_n[0]], -b.moment_n_m, -b.gimbal_accel_rad_s2])
+        u_ub = np.concatenate([[b.thrust_n[1]], b.moment_n_m, b.gimbal_accel_rad_s2])
+        self.u_bounds = (u_lb, u_ub)
+        self._lbw, self._ubw = np.tile(u_lb, N), np.tile(u_ub, N)
+        la = cfg.sl_mpc.attitude_lookahead_s
+        self._at_rp, self._at_yaw = self._lookahead(la[0]), self._lookahead(la[2])
+        self._at_gimbal = self._lookahead(cfg.sl_mpc.gimbal_lookahead_s)
+        self.reset()
+
+    # ------------------------------------------------------------------ warm start
+    def reset(self) -> None:
+        """Forget the previous solution (next solve is a cold start from hover inputs)."""
+        self._t_prev_s: float | None = None
+        self._U: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+        self._lam_x: np.ndarray | None = None
+
+    def _input_guess(self, elapsed_s: float | None) -> tuple[np.ndarray, bool]:
+        """Inputs of the previous solution shifted by ``elapsed_s`` (linear interpolation, last input
+        held), or hover inputs when there is none or it has run out. Returns (U, warm)."""
+        if self._U is None or elapsed_s is None or not 0.0 <= elapsed_s < self.N * self.dt_s:
+            return np.tile(self.model.hover_input(), (self.N, 1)), False
+        U_ext = np.vstack([self._U, self._U[-1:], self._U[-1:]])
+        s = np.arange(self.N) + elapsed_s / self.dt_s
+        i = np.floor(s).astype(int)
+        a = (s - i)[:, None]
+        return (1 - a) * U_ext[i] + a * U_ext[i + 1], True
+
+    # ------------------------------------------------------------------ solve
+    def _failed(self, message: str, t0: float) -> PlanResult:
+        return PlanResult(
+            status=PlanStatus.FAILED,
+            u0=self.model.hover_input(),
+            x_pred=np.zeros((self.N + 1, self.nx)),
+            u_pred=np.tile(self.model.hover_input(), (self.N, 1)),
+            solve_time_s=time.perf_counter() - t0,
+            iterations=0,
+            message=message,
+        )
+
+    def solve_at(self, t_s: float, x0: np.ndarray, **reference) -> PlanResult:
+        """Solve at the caller's time ``t_s`` (s) with the stage references built by
+        :func:`build_reference` from ``reference``; the warm start is shifted by the time since the
+        previous usable solve."""
+        try:
+            ref = build_reference(self.N + 1, self.dt_s, **reference)
+        except ValueError as exc:
+            return self._failed(f"bad reference: {exc}", time.perf_counter())
+        elapsed = None if self._t_prev_s is None else t_s - self._t_prev_s
+        res = self.solve(x0, ref, elapsed)
+        self._t_prev_s = t_s if res.usable else None
+        return res
+
+    def solve(self, x0: np.ndarray, ref: np.ndarray, elapsed_s: float | None = None) -> PlanResult:
+        """One control cycle. ``x0`` (nx,) measured state; ``ref`` (N+1, REF_WIDTH) stage references;
+        ``elapsed_s`` time since the previous solve (None or beyond the horizon: cold start)."""
+        t0 = time.perf_counter()
+        x0 = np.array(x0, dtype=float).ravel()
+        ref = np.asarray(ref, dtype=float)
+        if x0.shape != (self.nx,):
+            return self._failed(f"state has {x0.size} entries, expected {self.nx}", t0)
+        if ref.shape != (self.N + 1, REF_WIDTH):
+            return self._failed(f"reference has shape {ref.shape}, expected {(self.N + 1, REF_WIDTH)}", t0)
+        if not np.all(np.isfinite(x0)):
+            return self._failed("non-finite state", t0)
+        if not np.all(np.isfinite(ref)):
+            return self._failed("non-finite reference", t0)
+        qn = np.linalg.norm(x0[self.model.layout.quat])
+        if qn < 1e-6:
+            return self._failed("zero attitude quaternion", t0)
+        x0[self.model.layout.quat] /= qn
+
+        U, warm = self._input_guess(elapsed_s)
+        lbw, ubw = self._lbw, self._ubw
+        w = np.clip(U.ravel(), lbw, ubw)
+        p = np.concatenate([x0, ref.ravel()])
+        lam_a, lam_x = (self._lam_g, self._lam_x) if warm and self._lam_g is not None else (None, None)
+        converged, iterations, qp_status = False, 0, ""
+        try:
+            for iterations in range(1, self.max_iter + 1):
+                r, Jr, g, A = self._qp_data(w, p)
+                Jr, r, g = np.asarray(Jr), np.asarray(r).ravel(), np.asarray(g).ravel()
+                qp_args = {"h": 2.0 * Jr.T @ Jr, "g": 2.0 * Jr.T @ r, "a": A,
+                           "lba": self._lbg - g, "uba": self._ubg - g, "lbx": lbw - w, "ubx": ubw - w}  # fmt: skip
+                if lam_a is not None:
+                    qp_args["lam_a0"], qp_args["lam_x0"] = lam_a, lam_x
+                sol = self.qpsol(**qp_args)
+                qp_stats = self.qpsol.stats()
+                qp_status = str(qp_stats.get("return_status", ""))
+                qp_status = DAQP_EXIT.get(qp_status, qp_status)
+                if not qp_stats.get("success", False):
+                    self.reset()
+                    return self._failed(f"QP step {iterations} failed: {qp_status}", t0)
+                dw = np.asarray(sol["x"]).ravel()
+                lam_a, lam_x = np.asarray(sol["lam_a"]).ravel(), np.asarray(sol["lam_x"]).ravel()
+                w = np.clip(w + dw, lbw, ubw)
+                if np.max(np.abs(dw)) < CONVERGED_STEP:
+                    converged = True
+                    break
+            cost = float(np.sum(np.asarray(self._qp_data(w, p)[0]) ** 2)) if self.mode == "converge" else None
+        except RuntimeError as exc:  # CasADi raises on evaluation errors (e.g. NaN in a function)
+            self.reset()
+            return self._failed(f"solver error: {exc}", t0)
+        Us = w.reshape(self.N, self.nu)
+        Xs = np.asarray(self._rollout(w, p))
+        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(Xs))):
+            self.reset()
+            return self._failed(f"non-finite solution (QP: {qp_status})", t0)
+        status_text = f"{iterations} SQP iteration(s), QP: {qp_status}"
+        if self.mode == "rti":
+            status = PlanStatus.OK
+        else:
+            status = PlanStatus.OK if converged else PlanStatus.NOT_CONVERGED
+        self._U = Us.copy()
+        self._lam_g, self._lam_x = lam_a, lam_x
+        u0 = Us[0].copy()
+        extras = self._setpoints(Xs, Us)
+        if cost is not None:
+            extras["cost"] = cost
+        return PlanResult(
+            status=status,
+            u0=u0,
+            x_pred=Xs,
+            u_pred=Us,
+            solve_time_s=time.perf_counter() - t0,
+            iterations=iterations,
+            message="" if status is PlanStatus.OK else status_text,
+            extras=extras,
+        )
+
+    # ------------------------------------------------------------------ setpoints
+    def _lookahead(self, tau_s: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """State of the plan at t + tau_s: node k = floor(tau / dt), then RK4 under u_k for the rest."""
+        k = min(int(tau_s // self.dt_s), self.N - 1)
+        rest = tau_s - k * self.dt_s
+        F = self.model.discrete(rest, max(1, int(np.ceil(rest / 0.02)))) if rest > 1e-9 else None
+
+        def at(X: np.ndarray, U: np.ndarray) -> np.ndarray:
+            return X[k] if F is None else np.asarray(F(X[k], U[k])).ravel()
+
+        return at
+
+    def _setpoints(self, X: np.ndarray, U: np.ndarray) -> dict:
+        """Autopilot setpoints read off the plan ahead of t, clipped into the bounds (flag if clipped).
+
+        The thrust axis (roll, pitch) comes from the plan at t + attitude_lookahead_s[0], the heading
+        from t + [2]: an attitude P loop of gain K turns a lead of 1 / K into the planned rate. They are
+        combined as PX4 combines a thrust vector and a yaw (not as Euler angles, which would turn the
+        thrust axis with the heading). The body rates are the plan's at the first lookahead; the gimbal
+        targets at gimbal_lookahead_s.
+        """
+        L = self.model.layout
+        b = self.bounds
+        x_rp = self._at_rp(X, U)
+        q_wb, clipped = attitude_from_thrust_axis(
+            quat_to_rot(x_rp[L.quat])[:, 2], quat_to_euler(self._at_yaw(X, U)[L.quat])[2], b.max_tilt_rad
+        )
+        rate = x_rp[L.rate]
+        rate_c = np.clip(rate, -b.body_rate_rad_s, b.body_rate_rad_s)
+        xg = self._at_gimbal(X, U)
+        th = xg[L.gimbal_angle]
+        th_c = np.clip(th, *b.gimbal_angle_rad)
+        thr = xg[L.gimbal_rate]
+        thr_c = np.clip(thr, -b.gimbal_rate_rad_s, b.gimbal_rate_rad_s)
+        u0 = np.clip(U[0], *self.u_bounds)
+        thrust_n = float(u0[L.thrust])
+        thrust_norm = self.cfg.vehicle.thrust_to_normalized(thrust_n)
+        thrust_norm_c = float(np.clip(thrust_norm, 0.0, 1.0))
+        clipped = clipped or not (
+            np.array_equal(rate, rate_c) and np.array_equal(th, th_c) and np.array_equal(thr, thr_c)
+            and thrust_norm == thrust_norm_c
+        )  # fmt: skip
+        return {
+            "q_wb_sp": q_wb,
+            "body_rate_sp_flu_rad_s": rate_c,
+            "thrust_sp_n": thrust_n,
+            "thrust_sp_normalized": thrust_norm_c,
+            "gimbal_angle_sp_rad": th_c,
+            "gimbal_rate_sp_rad_s": thr_c,
+            "setpoint_clipped": bool(clipped),
+        }
+
+
+def compile_cached(fn: ca.Function) -> tuple[ca.Function, bool, str]:
+    """``fn`` compiled to C and cached on disk (keyed by a hash of the function), or ``fn`` itself with
+    the reason when that is not possible. Uses OT-MPC's compiler cache (one cache for the project)."""
+    try:
+        from .ot_mpc import _compiled
+    except ImportError as exc:
+        return fn, False, f"no code generator ({exc}); using the uncompiled solver"
+    return _compiled(fn)
+
+
+def attitude_from_thrust_axis(z_b_w: np.ndarray, yaw_rad: float, max_tilt_rad: float) -> tuple[np.ndarray, bool]:
+    """q_wb whose body z axis is ``z_b_w`` (tilted at most ``max_tilt_rad``) and whose heading is
+    ``yaw_rad``; also whether the tilt was clipped."""
+    z = np.asarray(z_b_w, dtype=float) / np.linalg.norm(z_b_w)
+    tilt = float(np.arccos(np.clip(z[2], -1.0, 1.0)))
+    clipped = tilt > max_tilt_rad
+    if clipped:
+        h = np.hypot(z[0], z[1])
+        z = np.array([z[0] / h * np.sin(max_tilt_rad), z[1] / h * np.sin(max_tilt_rad), np.cos(max_tilt_rad)])
+    x_c = np.array([np.cos(yaw_rad), np.sin(yaw_rad), 0.0])
+    y_b = np.cross(z, x_c)
+    y_b /= np.linalg.norm(y_b)
+    x_b = np.cross(y_b, z)
+    return rot_to_quat(np.column_stack([x_b, y_b, z])), clipped
+
+
+def _resample_rows(a: np.ndarray | None, n: int, dt_out_s: float, dt_in_s: float, name: str) -> np.ndarray:
+    """Rows sampled dt_in_s apart (m, 3) -> n rows dt_out_s apart, linear in between, the last row
+    held beyond the end; (3,) is broadcast."""
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] == 0:
+        raise ValueError(f"{name} must have shape (m, 3), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} is not finite")
+    s = np.minimum(np.arange(n) * (dt_out_s / dt_in_s), a.shape[0] - 1)
+    i = np.minimum(np.floor(s + 1e-9).astype(int), a.shape[0] - 1)
+    j = np.minimum(i + 1, a.shape[0] - 1)
+    f = np.clip(s - i, 0.0, 1.0)[:, None]
+    return (1.0 - f) * a[i] + f * a[j]
+
+
+def path_velocity(path_w_m: np.ndarray, dt_s: float) -> np.ndarray:
+    """Velocity (m/s) of a sampled path by finite differences (central inside, one-sided at the ends)."""
+    if len(path_w_m) < 2:
+        return np.zeros_like(path_w_m)
+    return np.gradient(path_w_m, dt_s, axis=0)
+
+
+def build_reference(
+    n_stages: int,
+    dt_s: float,
+    path_w_m: np.ndarray,
+    path_vel_w_m_s: np.ndarray | None = None,
+    views_w: np.ndarray | None = None,
+    object_w_m: np.ndarray | None = None,
+    object_vel_w_m_s: np.ndarray | None = None,
+    sample_dt_s: float | None = None,
+) -> np.ndarray:
+    """Stage references (n_stages, REF_WIDTH) for k = 0..N, dt_s apart, from inputs whose rows are
+    ``sample_dt_s`` apart (default dt_s; e.g. the OT-MPC's grid), resampled linearly, the last row
+    held. ``views_w`` is normalized; without views the horizontal +x direction (unused by PAMPC)."""
+    dt_in = dt_s if sample_dt_s is None else float(sample_dt_s)
+    if not dt_in > 0.0:
+        raise ValueError(f"sample_dt_s must be > 0, got {sample_dt_s}")
+
+    def rows(a: np.ndarray, name: str) -> np.ndarray:
+        return _resample_rows(a, n_stages, dt_s, dt_in, name)
+
+    path = rows(path_w_m, "path_w_m")
+    vel = path_velocity(path, dt_s) if path_vel_w_m_s is None else rows(path_vel_w_m_s, "path_vel")
+    ref = np.zeros((n_stages, REF_WIDTH))
+    ref[:, REF_POS], ref[:, REF_VEL] = path, vel
+    if views_w is not None:
+        v = rows(views_w, "views_w")
+        n = np.linalg.norm(v, axis=1, keepdims=True)
+        if np.any(n < 1e-9):
+            raise ValueError("view vectors must be non-zero")
+        ref[:, REF_VIEW] = v / n
+    else:
+        ref[:, REF_VIEW] = [1.0, 0.0, 0.0]
+    if object_w_m is not None:
+        ref[:, REF_OBJ] = rows(object_w_m, "object_w_m")
+    if object_vel_w_m_s is not None:
+        ref[:, REF_OBJ_VEL] = rows(object_vel_w_m_s, "object_vel")
+    return ref
+
+
+class SlMpc:
+    """SL-MPC (20): tracks the OT-MPC path and drives the camera view to the planned views c_k*.
+
+    ``solve(t_s, state, path_w_m, views_w)``: ``state`` = x_r (13 + 2 n_g) in ENU/FLU; ``path_w_m``
+    the OT-MPC path p_b,k* for k = 0..N (or 1..N; the first row is then repeated for k = 0);
+    ``views_w`` c_k* for k = 1..N (unit, world); rows ``sample_dt_s`` apart (default OT-MPC's dt,
+    resampled to SL-MPC's grid when that differs). Returns a :class:`PlanResult`; see
+    :meth:`WholeBodyOcp._setpoints` for the ``extras``.
+    """
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.model = QuadrotorModel(cfg.vehicle, cfg.gimbal)
+        stage, terminal = sl_mpc_cost(self.model, cfg)
+        self.ocp = WholeBodyOcp(self.model, cfg, cfg.sl_mpc.horizon_steps, cfg.sl_mpc.dt_s, stage, terminal, "sl_mpc")
+        self.N, self.dt_s = self.ocp.N, self.ocp.dt_s
+
+    def reset(self) -> None:
+        self.ocp.reset()
+
+    def solve(
+        self,
+        t_s: float,
+        state: np.ndarray,
+        path_w_m: np.ndarray,
+        views_w: np.ndarray,
+        path_vel_w_m_s: np.ndarray | None = None,
+        sample_dt_s: float | None = None,
+    ) -> PlanResult:
+        path = np.asarray(path_w_m, dtype=float)
+        if path.ndim == 2 and path.shape[0] == self.N:
+            path = np.vstack([path[:1], path])
+        views = np.asarray(views_w, dtype=float)
+        if views.ndim == 2 and views.shape[0] == self.N:
+            views = np.vstack([views[:1], views])
+        dt_in = self.cfg.ot_mpc.dt_s if sample_dt_s is None else sample_dt_s
+        return self.ocp.solve_at(
+            t_s, state, path_w_m=path, path_vel_w_m_s=path_vel_w_m_s, views_w=views, sample_dt_s=dt_in
+        )
+
+
+def bench(config: Config, rng: np.random.Generator) -> dict:
+    """SL-MPC closed-loop timing: 600 cycles at 100 Hz on the model itself, tracking a path step."""
+    from ..evaluation.bench import timing_summary
+
+    t0 = time.perf_counter()
+    mpc = SlMpc(config)
+    build_s = time.perf_counter() - t0
+    model = mpc.model
+    x = model.hover_state(np.zeros(3), 0.0, np.full(config.gimbal.n_g, 0.3))
+    x[:3] += rng.normal(0.0, 0.05, 3)
+    dt = 1.0 / config.runtime.control_rate_hz
+    times, statuses = [], []
+    target = np.array([2.0, 0.0, 0.0])
+    view = np.array([np.cos(0.4), 0.0, -np.sin(0.4)])
+    for i in range(600):
+        path = np.tile(target if i >= 50 else np.zeros(3), (mpc.N + 1, 1))
+        res = mpc.solve(i * dt, x, path, np.tile(view, (mpc.N, 1)))
+        times.append(res.solve_time_s)
+        statuses.append(res.status.value)
+        x = model.step(x, res.u0, dt, substeps=2)
+    out = timing_summary(times)
+    out.update(
+        failed=statuses.count("failed"), not_converged=statuses.count("not_converged"),
+        final_pos_err_m=round(float(np.linalg.norm(x[:3] - target)), 4), build_s=round(build_s, 3),
+        mode=config.sl_mpc.mode, qp_solver=config.sl_mpc.qp_solver, codegen=mpc.ocp.codegen_used, n_g=config.gimbal.n_g,
+    )  # fmt: skip
+    return out
+
+
+def bench_cycle(config: Config, rng: np.random.Generator) -> dict:
+    """One full 100 Hz control cycle, 600 cycles: OT-MPC (object information filter + predictor fed
+    by simulated range-bearing measurements) -> view planner (at ``runtime.view_planner_rate_hz``,
+    300 ground features) -> SL-MPC, with the whole-body CasADi model as the plant and an object on
+    the chase evaluator's ellipse. Times the planners' work per cycle (not the plant step)."""
+    from ..estimation.information_filter import ObjectInformationFilter
+    from ..estimation.measurement import sample_measurement
+    from ..estimation.predictor import ConstantVelocityPredictor
+    from ..evaluation.bench import timing_summary
+    from ..evaluation.chase import look_at_w_c, object_position_w_m
+    from .ot_mpc import OtMpc, vech
+    from .view_planner import ViewPlanner
+
+    ot, sl = OtMpc(config), SlMpc(config)
+    planner = ViewPlanner(config, rng=np.random.default_rng(config.view_planner.seed))
+    filt, pred = ObjectInformationFilter(config.object_estimator), ConstantVelocityPredictor(config.object_estimator)
+    model = sl.model
+    e_rho, e_beta = config.sensor_model.e_rho, config.sensor_model.e_beta
+    dt = 1.0 / config.runtime.control_rate_hz
+    plan_every = max(1, int(round(config.runtime.control_rate_hz / config.runtime.view_planner_rate_hz)))
+    meas_every = max(1, int(round(config.runtime.control_rate_hz / config.camera.rate_hz)))
+    feats = np.column_stack([rng.uniform(-4.0, 4.0, 300), rng.uniform(-4.0, 4.0, 300), np.zeros(300)])
+    p0 = object_position_w_m("ellipse", 0.0) + np.array([-1.5, 0.0, config.runtime.flight_altitude_m])
+    x = model.hover_state(p0, 0.0, np.full(config.gimbal.n_g, 0.6))
+    views = np.tile(model.view_vector(x), (sl.N, 1))
+    total, t_ot, t_vp, t_sl, planned, failed = [], [], [], [], [], 0
+    for k in range(600 + 50):
+        t = k * dt
+        p_t = object_position_w_m("ellipse", t)
+        if k > 0:
+            filt.predict(dt)
+            pred.predict(dt)
+        if k % meas_every == 0:
+            R_w_c = look_at_w_c(x[:3], p_t)
+            z, V = sample_measurement(p_t, x[:3], R_w_c, e_rho, e_beta, rng)
+            filt.update(z, V, R_w_c, x[:3])
+            pred.update(z, V, R_w_c, x[:3])
+        if not filt.initialized:
+            x = model.step(x, model.hover_input(), dt, substeps=2)
+            continue
+        c0 = time.perf_counter()
+        p_t_pred = pred.horizon(ot.n, ot.dt_s)
+        ot_res = ot.solve(np.concatenate([x[:3], x[7:10], vech(filt.info_matrix)]), p_t_pred, t)
+        path = ot_res.extras["path_w_m"] if ot_res.usable else np.tile(x[:3], (sl.N + 1, 1))
+        c1 = time.perf_counter()
+        if k % plan_every == 0:
+            views = planner.plan(model.view_vector(x), path[1:], feats, p_t_pred[1:]).views_w
+        c2 = time.perf_counter()
+        res = sl.solve(t, x, path, views)
+        c3 = time.perf_counter()
+        failed += (not res.usable) + (not ot_res.usable)
+        x = model.step(x, res.u0 if res.usable else model.hover_input(), dt, substeps=2)
+        if k >= 50:  # after the estimator has settled
+            planned.append(k % plan_every == 0)
+            total.append(c3 - c0)
+            t_ot.append(c1 - c0)
+            t_vp.append(c2 - c1)
+            t_sl.append(c3 - c2)
+    out = timing_summary(total)
+    total_ms, planned = np.asarray(total) * 1e3, np.asarray(planned)
+    out.update(
+        p99_ms_planner_cycles=round(float(np.percentile(total_ms[planned], 99)), 4),
+        p99_ms_other_cycles=round(float(np.percentile(total_ms[~planned], 99)), 4),
+        ot_mpc_median_ms=round(float(np.median(t_ot)) * 1e3, 4),
+        view_planner_p99_ms=round(float(np.percentile(t_vp, 99)) * 1e3, 4),
+        sl_mpc_median_ms=round(float(np.median(t_sl)) * 1e3, 4),
+        failed_solves=failed,
+        mean_distance_m=round(float(np.linalg.norm(x[:3] - p_t)), 3),
+    )
+    return out

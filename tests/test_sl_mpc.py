@@ -1,0 +1,216 @@
+"""SL-MPC (20): build, solve, bad input, bounds of the outputs, and closed loop on the SITL physics."""
+
+import numpy as np
+import pytest
+
+from sitl.airframe import load_airframe
+from sitl.vehicle import SimVehicle
+from slot_companion.config import load_config
+from slot_companion.geometry import euler_to_quat, quat_to_euler, quat_to_rot
+from slot_companion.planning.result import PlanStatus
+from slot_companion.planning.sl_mpc import SlMpc, attitude_from_thrust_axis
+
+TWO_AXIS = (
+    "gimbal.joints=[{axis: tilt, min_rad: -0.35, max_rad: 1.57, rate_max_rad_s: 2.0, accel_max_rad_s2: 10.0},"
+    " {axis: pan, min_rad: -1.0, max_rad: 1.0, rate_max_rad_s: 2.0, accel_max_rad_s2: 10.0}]"
+)
+
+
+def _view(az, el):
+    return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+
+
+@pytest.fixture(scope="module")
+def mpc1():
+    return SlMpc(load_config())
+
+
+def _check_outputs(mpc, res):
+    cfg = mpc.cfg
+    e = res.extras
+    b = mpc.ocp.bounds
+    assert np.all(np.isfinite(res.u0)) and np.all(np.isfinite(res.x_pred)) and np.all(np.isfinite(res.u_pred))
+    lo, hi = mpc.ocp.u_bounds
+    assert np.all(res.u0 >= lo - 1e-9) and np.all(res.u0 <= hi + 1e-9)
+    assert 0.0 <= e["thrust_sp_normalized"] <= 1.0
+    assert np.isclose(np.linalg.norm(e["q_wb_sp"]), 1.0)
+    roll, pitch, _ = quat_to_euler(e["q_wb_sp"])
+    assert abs(roll) <= cfg.sl_mpc.max_tilt_rad + 1e-9 and abs(pitch) <= cfg.sl_mpc.max_tilt_rad + 1e-9
+    assert np.all(np.abs(e["body_rate_sp_flu_rad_s"]) <= b.body_rate_rad_s + 1e-12)
+    th = e["gimbal_angle_sp_rad"]
+    assert np.all(th >= b.gimbal_angle_rad[0]) and np.all(th <= b.gimbal_angle_rad[1])
+    assert np.all(np.abs(e["gimbal_rate_sp_rad_s"]) <= b.gimbal_rate_rad_s + 1e-12)
+    assert isinstance(e["setpoint_clipped"], bool)
+
+
+@pytest.mark.parametrize("over", [[], [TWO_AXIS]], ids=["n_g=1", "n_g=2"])
+def test_build_and_one_solve(over):
+    cfg = load_config([], over)
+    mpc = SlMpc(cfg)
+    n_g = cfg.gimbal.n_g
+    assert mpc.model.nx == 13 + 2 * n_g and mpc.model.nu == 4 + n_g
+    x = mpc.model.hover_state(np.array([0.0, 0.0, 1.5]), 0.0, np.full(n_g, 0.3))
+    res = mpc.solve(0.0, x, np.tile([0.5, 0.2, 1.5], (mpc.N + 1, 1)), np.tile(_view(0.3, -0.5), (mpc.N, 1)))
+    assert res.status is PlanStatus.OK and res.iterations == 1
+    assert res.x_pred.shape == (mpc.N + 1, mpc.model.nx) and res.u_pred.shape == (mpc.N, mpc.model.nu)
+    _check_outputs(mpc, res)
+    # the first step moves toward the reference: thrust tilts the vehicle toward +x, +y
+    assert res.x_pred[-1, 0] > 0.0 and res.x_pred[-1, 1] > 0.0
+
+
+def test_nan_state_and_bad_reference_fail_cleanly(mpc1):
+    x = mpc1.model.hover_state(np.zeros(3))
+    x[7] = np.nan
+    path, views = np.zeros((mpc1.N + 1, 3)), np.tile(_view(0, -0.4), (mpc1.N, 1))
+    res = mpc1.solve(0.0, x, path, views)
+    assert res.status is PlanStatus.FAILED and "non-finite" in res.message and not res.usable
+    assert np.all(np.isfinite(res.u0))  # never NaN, even when FAILED
+    res = mpc1.solve(0.0, mpc1.model.hover_state(np.zeros(3)), path, np.zeros((mpc1.N, 3)))
+    assert res.status is PlanStatus.FAILED and "view" in res.message
+    res = mpc1.solve(0.0, np.zeros(5), path, views)
+    assert res.status is PlanStatus.FAILED
+    bad_path = path.copy()
+    bad_path[3, 1] = np.inf
+    assert mpc1.solve(0.0, mpc1.model.hover_state(np.zeros(3)), bad_path, views).status is PlanStatus.FAILED
+    # and it recovers on the next good input
+    assert mpc1.solve(0.01, mpc1.model.hover_state(np.zeros(3)), path, views).status is PlanStatus.OK
+
+
+def test_infeasible_start_is_failed_not_silent(mpc1):
+    """Gimbal at 1.55 rad moving down at 2 rad/s: no admissible acceleration keeps it below 1.57 rad."""
+    mpc1.reset()
+    x = mpc1.model.hover_state(np.zeros(3), 0.0, np.array([1.55]))
+    x[14] = 2.0
+    res = mpc1.solve(0.0, x, np.zeros((mpc1.N + 1, 3)), np.tile(_view(0, -0.4), (mpc1.N, 1)))
+    assert res.status is PlanStatus.FAILED and "infeasible" in res.message
+    assert np.all(np.isfinite(res.u0))
+
+
+def test_outputs_stay_finite_and_in_bounds_from_hard_states(mpc1):
+    """Far references, tilted and spinning starts: outputs are clipped into the bounds and flagged."""
+    rng = np.random.default_rng(0)
+    clipped = 0
+    for _ in range(25):
+        mpc1.reset()
+        x = mpc1.model.hover_state(np.zeros(3), 0.0, np.array([rng.uniform(-0.3, 1.5)]))
+        x[3:7] = euler_to_quat(*rng.uniform([-0.55, -0.55, -3.0], [0.55, 0.55, 3.0]))
+        x[7:10] = rng.uniform(-3.0, 3.0, 3)
+        x[10:13] = rng.uniform(-2.5, 2.5, 3)
+        x[14] = rng.uniform(-1.5, 1.5)
+        path = np.tile(rng.uniform(-10.0, 10.0, 3), (mpc1.N + 1, 1))
+        views = np.tile(_view(rng.uniform(-3, 3), rng.uniform(-1.5, 0.3)), (mpc1.N, 1))
+        res = mpc1.solve(0.0, x, path, views)
+        if res.status is PlanStatus.FAILED:
+            assert np.all(np.isfinite(res.u0)) and res.message
+            continue
+        _check_outputs(mpc1, res)
+        clipped += res.extras["setpoint_clipped"]
+    assert clipped > 0  # some of these needed clipping, and said so
+
+
+def test_converge_mode_converges_and_rti_approaches_it():
+    cfg_c = load_config([], ["sl_mpc.mode=converge"])
+    conv = SlMpc(cfg_c)
+    rti = SlMpc(load_config())
+    x = conv.model.hover_state(np.array([0.0, 0.0, 1.5]), 0.2, np.array([0.3]))
+    path = np.tile([1.0, 0.0, 1.5], (conv.N + 1, 1))
+    views = np.tile(_view(0.5, -0.5), (conv.N, 1))
+    rc = conv.solve(0.0, x, path, views)
+    assert rc.status is PlanStatus.OK and rc.iterations > 1
+    for _ in range(15):  # RTI iterations from the same state: the warm start converges to the same plan
+        rr = rti.solve(0.0, x, path, views)
+    assert np.allclose(rr.u_pred, rc.u_pred, atol=1e-3 * np.max(np.abs(rc.u_pred)))
+
+
+def _sim_state(veh):
+    return np.concatenate([veh.rigid_body_state, veh.gimbal_angles_rad, veh.gimbal_rates_rad_s])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("setpoint", ["attitude", "body_rate"])
+def test_closed_loop_on_sitl_physics_follows_a_2m_step_and_holds_the_view(setpoint):
+    """SimVehicle (rotor lag, drag, PX4-like attitude loop, gimbal servo) flown by SL-MPC in RTI
+    mode at 100 Hz with attitude (type_mask 7) or body-rate (128) + thrust setpoints and gimbal
+    angle targets. The reference path steps 2 m at t = 1 s; the planned view needs a 46 deg yaw
+    turn and 0.5 rad of tilt."""
+    cfg = load_config()
+    mpc = SlMpc(cfg)
+    veh = SimVehicle(load_airframe(), rng=np.random.default_rng(0), start_pos_w_m=(0.0, 0.0, 1.5), in_air=True,
+                     gimbal_angles_rad=[0.3])  # fmt: skip
+    view = _view(0.8, -0.5)
+    views = np.tile(view, (mpc.N, 1))
+    start, goal = np.array([0.0, 0.0, 1.5]), np.array([2.0, 0.0, 1.5])
+    dt, t_step = 1.0 / cfg.runtime.control_rate_hz, 1.0
+    errs, angles, times = [], [], []
+    for i in range(int(6.0 / dt)):
+        t = i * dt
+        ref = goal if t >= t_step else start
+        res = mpc.solve(t, _sim_state(veh), np.tile(ref, (mpc.N + 1, 1)), views)
+        assert res.status is PlanStatus.OK
+        e = res.extras
+        if setpoint == "attitude":
+            assert veh.set_attitude_target(e["q_wb_sp"], e["thrust_sp_normalized"])
+        else:
+            assert veh.set_rate_target(e["body_rate_sp_flu_rad_s"], e["thrust_sp_normalized"])
+        veh.set_gimbal_angles(e["gimbal_angle_sp_rad"])
+        if i == 0:
+            assert veh.set_mode("OFFBOARD").name == "ACCEPTED"
+        veh.step(dt)
+        times.append(t + dt)
+        errs.append(np.linalg.norm(veh.pos_w_m - ref))
+        angles.append(np.degrees(np.arccos(np.clip(veh.R_w_c[:, 0] @ view, -1.0, 1.0))))
+    times, errs, angles = map(np.asarray, (times, errs, angles))
+    assert veh.mode == "OFFBOARD"
+    assert np.max(errs[times >= t_step + 3.0]) < 0.1
+    assert np.max(angles[times >= 5.0]) < 5.0
+
+
+def test_attitude_from_thrust_axis_keeps_the_axis_and_the_heading():
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        z = rng.normal(size=3)
+        z[2] = abs(z[2]) + 1.0
+        z /= np.linalg.norm(z)
+        yaw = rng.uniform(-np.pi, np.pi)
+        q, clipped = attitude_from_thrust_axis(z, yaw, 1.2)
+        R = quat_to_rot(q)
+        x_c = np.array([np.cos(yaw), np.sin(yaw), 0.0])  # heading as PX4 defines it: y_b is normal to x_c
+        assert not clipped and np.allclose(R[:, 2], z) and abs(R[:, 1] @ x_c) < 1e-12 and R[:, 0] @ x_c > 0
+    q, clipped = attitude_from_thrust_axis(np.array([1.0, 0.0, 0.2]), 0.3, 0.6)
+    assert clipped and np.isclose(np.arccos(quat_to_rot(q)[2, 2]), 0.6)
+
+
+@pytest.mark.slow
+def test_view_planner_and_sl_mpc_turn_toward_features_keeping_the_object_in_view():
+    """Hover on a fixed path point; the object is ahead, the textured patch to its left. With the view
+    planner (10 Hz) feeding SL-MPC (100 Hz) on the SITL physics, the view information grows while
+    the object stays inside the visibility cone (14)."""
+    from slot_companion.planning.view_planner import ViewPlanner
+
+    cfg = load_config()
+    mpc, planner = SlMpc(cfg), ViewPlanner(cfg)
+    veh = SimVehicle(load_airframe(), rng=np.random.default_rng(3), start_pos_w_m=(0.0, 0.0, 1.5), in_air=True,
+                     gimbal_angles_rad=[0.7])  # fmt: skip
+    rng = np.random.default_rng(1)
+    obj = np.array([1.5, 0.0, 0.0])
+    feats = np.array([1.5, 1.8, 0.0]) + rng.normal(0.0, 0.4, (150, 3)) * [1.0, 1.0, 0.0]
+    path = np.tile([0.0, 0.0, 1.5], (mpc.N + 1, 1))
+    dt = 1.0 / cfg.runtime.control_rate_hz
+    every = int(round(cfg.runtime.control_rate_hz / cfg.runtime.view_planner_rate_hz))
+    tr0 = planner.info.trace(veh.R_w_c[:, 0], veh.pos_w_m, feats, obj)[0]
+    off_axis = []
+    for i in range(int(4.0 / dt)):
+        if i % every == 0:
+            views = planner.plan(veh.R_w_c[:, 0], path[1:], feats, obj).views_w
+        res = mpc.solve(i * dt, _sim_state(veh), path, views)
+        assert res.status is PlanStatus.OK
+        veh.set_attitude_target(res.extras["q_wb_sp"], res.extras["thrust_sp_normalized"])
+        veh.set_gimbal_angles(res.extras["gimbal_angle_sp_rad"])
+        if i == 0:
+            assert veh.set_mode("OFFBOARD").name == "ACCEPTED"
+        veh.step(dt)
+        rel = obj - veh.pos_w_m
+        off_axis.append(np.arccos(veh.R_w_c[:, 0] @ rel / np.linalg.norm(rel)))
+    tr1 = planner.info.trace(veh.R_w_c[:, 0], veh.pos_w_m, feats, obj)[0]
+    assert tr1 > 1.5 * tr0 and tr1 > cfg.view_planner.trace_min
+    assert max(off_axis) < cfg.camera.fov_rad
