@@ -63,7 +63,7 @@ ot_mpc:                           # OCP (11)
   integrator_substeps: 2          # RK4 substeps per dt, at least; raised at build so that 2 q |S| h <= 1 ((7) gets stiff with white 30 Hz frames) [ours]
   mode: rti                       # rti = one SQP iteration per cycle [paper]; converge = iterate to convergence
   max_iter: 100                   # SQP iterations in converge mode [ours]
-  codegen: false                  # compile the solver to C (cached on disk) [ours]
+  codegen: false                  # compile the OCP linearisation to C once (20-40 s, cached on disk by a hash; falls back if no compiler) [ours]
 
 view_planner:                     # COFEE information (12)-(14) and time-based RRT (15)
   w_t: 100.0                      # weight of the object term w_T: the object at ~2 m outweighs ~120 features at 2.5 m [ours; the paper: "rather large"; with 10 a textured floor pulled the object out of view in closed loop]

@@ -25,6 +25,7 @@ ENTRIES: dict[str, str] = {
     "pampc": "slot_companion.planning.pampc:bench",
     "cycle": "slot_companion.planning.sl_mpc:bench_cycle",
     "perception": "slot_companion.evaluation.perception_bench:perception",
+    "lockstep": "slot_companion.evaluation.lockstep:bench",
 }
 
 

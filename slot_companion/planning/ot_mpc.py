@@ -1,0 +1,483 @@
+"""OT-MPC (11): point-mass vehicle + object information matrix; plans the chasing path p_b,k*.
+
+State (8) x = [p_b (m), v_b (m/s), vech(S) (m^-2)] in R^12 (world ENU, vech order (9)), input
+u = a_b (m/s^2) (10). The transition is RK4 (at least ``integrator_substeps`` substeps per dt) of
+
+    p_b' = v_b,  v_b' = u,  S' = -S Q S + f_meas M(p_b, p_T(t))        ((7) with A = 0, (10))
+
+where Q = ``object_estimator.process_noise_m2_s`` I, f_meas = min(``camera.rate_hz``, 1 / (2 tau)) the
+effective independent measurements per second (so f_meas M is the information rate the real filter
+receives, see ``information_filter``) and p_T(t) is linear between the predictor's p_T,k*
+(parameters). Cost: sum_k w_p phi(S_k) + v_k^T W_v v_k + sum_k u_k^T W_u u_k,
+with phi selected by ``ot_mpc.objective``:
+
+- ``trace_info``  phi = -log tr S      (the paper's)
+- ``a_optimal``   phi =  log tr S^-1   (A-optimal: log of tr P)
+- ``d_optimal``   phi = -log det S     (D-optimal)
+
+Bounds: |v| <= v_max (k >= 1) and |u| <= u_max hard; the distance band d_min <= |p_b - p_T,k*| <= d_max
+and the altitude band z_min <= z <= z_max (k >= 1) soft, with slacks on d^2 and z (exact L1 penalty
+``slack_weight``), so that the QP stays feasible when the estimate jumps or the vehicle starts below
+the band (take-off). A start that breaks the velocity bound beyond what u_max can fix within dt is
+infeasible and reported as FAILED.
+Naive chasing is the same problem with w_p = 0.
+
+The NLP is built once at construction, stage-ordered so that HPIPM solves its QP by the Riccati
+structure. ``mode: rti`` takes one full SQP step per call (real-time iteration) with an
+objective-only Hessian (Gauss-Newton-like; convexified: for a_optimal the Hessian of log g drops the
+negative rank-1 part -grad g grad g^T / g^2), warm-started from the previous controls shifted by the
+time since the previous call and rolled out from the current state; ``mode: converge`` iterates the
+same SQP with line search to convergence (``max_iter``), for reference. ``codegen: true`` compiles
+the linearisation to C once (cached on disk, keyed by a hash of the function) and falls back to the
+uncompiled function when no compiler is present or compilation fails.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from ..config import Config
+from ..estimation.information_filter import information_rate_hz
+from .result import PlanResult, PlanStatus
+
+NX, NU = 12, 3
+NSLACK = 2  # per stage: distance band (on d^2), altitude band
+_VECH = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # (9)
+_REG = 1e-6  # diagonal regularisation of the QP Hessian (scaled variables)
+_MIN_RANGE_M = 1e-3
+_HPIPM_STATUS = {
+    "1": "iteration limit",
+    "2": "minimum step length: usually an infeasible problem (state bounds that cannot hold)",
+    "3": "NaN in the computation",
+}
+
+
+def vech(S: np.ndarray) -> np.ndarray:
+    """Half-vectorisation (9) of a symmetric 3x3 matrix: [s_xx, s_xy, s_xz, s_yy, s_yz, s_zz]."""
+    S = np.asarray(S, float)
+    return np.array([S[i, j] for i, j in _VECH])
+
+
+def unvech(s: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`vech`: symmetric 3x3 from its 6 entries."""
+    s = np.asarray(s, float)
+    S = np.empty((3, 3))
+    for n, (i, j) in enumerate(_VECH):
+        S[i, j] = S[j, i] = s[n]
+    return S
+
+
+def _sym_unvech(s) -> ca.SX:
+    return ca.vertcat(
+        ca.horzcat(s[0], s[1], s[2]),
+        ca.horzcat(s[1], s[3], s[4]),
+        ca.horzcat(s[2], s[4], s[5]),
+    )
+
+
+def _sym_vech(S) -> ca.SX:
+    return ca.vertcat(*[S[i, j] for i, j in _VECH])
+
+
+def _sym_fim(rel, e_rho: float, e_beta: float) -> ca.SX:
+    """M of (3) (m^-2) for relative position rel = p_T - p_C in the world frame (rotation invariant)."""
+    r = ca.sqrt(ca.dot(rel, rel) + _MIN_RANGE_M**2)
+    b = rel / r
+    bbT = b @ b.T
+    return bbT / (r**2 * e_rho) + (ca.SX.eye(3) - bbT) / (r * e_beta)
+
+
+def _sym_det_and_adj_trace(S) -> tuple[ca.SX, ca.SX]:
+    """det S and tr adj(S) (sum of principal 2x2 minors), so tr S^-1 = tr adj(S) / det S."""
+    det = ca.det(S)
+    minors = S[1, 1] * S[2, 2] - S[1, 2] ** 2 + S[0, 0] * S[2, 2] - S[0, 2] ** 2 + S[0, 0] * S[1, 1] - S[0, 1] ** 2
+    return det, minors
+
+
+def _phi_and_convex_hessian(objective: str, s_vars: ca.SX, info_scale: float) -> tuple[ca.SX, ca.SX]:
+    """phi(S) of the selected objective and a positive semidefinite Hessian of it w.r.t. ``s_vars``.
+
+    ``s_vars`` are the scaled entries vech(S) / info_scale.
+    """
+    S = _sym_unvech(s_vars * info_scale)
+    if objective == "trace_info":
+        phi = -ca.log(ca.trace(S))
+        hess = ca.hessian(phi, s_vars)[0]  # convex in S: exact Hessian is PSD
+    elif objective == "a_optimal":
+        det, minors = _sym_det_and_adj_trace(S)
+        g = minors / det  # tr S^-1, convex on S > 0
+        phi = ca.log(g)
+        hess = ca.hessian(g, s_vars)[0] / g  # Hessian of log g without -grad g grad g^T / g^2
+    elif objective == "d_optimal":
+        phi = -ca.log(ca.det(S))
+        hess = ca.hessian(phi, s_vars)[0]  # convex on S > 0
+    else:  # pragma: no cover - the schema restricts the literal
+        raise ValueError(f"unknown objective {objective!r}")
+    return phi, hess
+
+
+class OtMpc:
+    """The OCP (11), built once; call :meth:`solve` every control cycle.
+
+    ``solve(x0, p_t_pred_w_m, t_s)``: current state (12,) = [p_b, v_b, vech(S)] and the predicted object
+    positions p_T,k* (N+1, 3) for k = 0..N at ``dt_s``; returns a :class:`PlanResult` with
+    ``u0`` the acceleration command (m/s^2, world), ``x_pred`` (N+1, 12), ``u_pred`` (N, 3) and
+    ``extras``: ``path_w_m`` (N+1, 3) = p_b,k*, ``tr_p_pred_m2`` (N+1,) = tr S_k^-1,
+    ``distance_m`` (N+1,), ``slack_max_m2`` (largest distance-band violation in d^2),
+    ``altitude_slack_max_m`` (largest altitude-band violation).
+    """
+
+    def __init__(self, config: Config) -> None:
+        c = config.ot_mpc
+        self.cfg = c
+        self.n = c.horizon_steps
+        self.dt_s = c.dt_s
+        self.mode = c.mode
+        self.w_p = c.w_p
+        e_rho, e_beta = config.sensor_model.e_rho, config.sensor_model.e_beta
+        q = config.object_estimator.process_noise_m2_s
+        rate_hz = information_rate_hz(config.camera.rate_hz, config.object_estimator.noise_correlation_s)
+        d_mid = 0.5 * (c.d_min_m + c.d_max_m)
+        # typical steady-state lateral information sqrt(rate / (d e_beta q)), used to scale vech(S)
+        self.info_scale = float(np.sqrt(rate_hz / (d_mid * e_beta * q)))
+        t0 = time.perf_counter()
+        self._build(config, e_rho, e_beta, q, rate_hz)
+        self.build_s = time.perf_counter() - t0
+        self._warm: np.ndarray | None = None
+        self._t_prev: float | None = None
+
+    # ------------------------------------------------------------------ build
+    def _build(self, config: Config, e_rho: float, e_beta: float, q: float, rate_hz: float) -> None:
+        c, N, dt = self.cfg, self.n, self.dt_s
+        sc = self.info_scale
+        scale = np.concatenate([np.ones(6), np.full(6, sc)])  # physical = scale * scaled
+        self._scale = scale
+
+        # continuous dynamics in scaled state
+        xs = ca.SX.sym("x", NX)
+        u = ca.SX.sym("u", NU)
+        pt = ca.SX.sym("pt", 3)
+        S = _sym_unvech(xs[6:] * sc)
+        Sdot = -q * (S @ S) + rate_hz * _sym_fim(pt - xs[:3], e_rho, e_beta)
+        xdot = ca.vertcat(xs[3:6], u, _sym_vech(Sdot) / sc)
+        f = ca.Function("f", [xs, u, pt], [xdot])
+
+        # RK4 over one shooting interval, p_T linear between p_T,k* and p_T,k+1*
+        pa, pb = ca.SX.sym("pa", 3), ca.SX.sym("pb", 3)
+        # RK4 of S' = -S Q S + f M is stable for 2 q |S| h < 2.8; at the steady state of the nearest
+        # distance |S| ~ sqrt(f M_lateral / q): use at least enough substeps for 2 q |S| h <= 1.
+        s_ss = np.sqrt(rate_hz / (c.d_min_m * e_beta * q))
+        m = max(c.integrator_substeps, int(np.ceil(2.0 * q * s_ss * dt)))
+        self.substeps = m
+        h = dt / m
+        self._info_max = 1.0 / (q * h)
+        xk = xs
+        for i in range(m):
+            s0, s1 = i / m, (i + 1) / m
+            p0 = pa + s0 * (pb - pa)
+            p1 = pa + s1 * (pb - pa)
+            ph = 0.5 * (p0 + p1)
+            k1 = f(xk, u, p0)
+            k2 = f(xk + h / 2 * k1, u, ph)
+            k3 = f(xk + h / 2 * k2, u, ph)
+            k4 = f(xk + h * k3, u, p1)
+            xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        F = ca.Function("F", [xs, u, pa, pb], [xk])
+        self._rollout = F.mapaccum("rollout", N)
+
+        # objective pieces
+        s_vars = ca.SX.sym("s", 6)
+        phi, phi_hess = _phi_and_convex_hessian(c.objective, s_vars, sc)
+        phi_f = ca.Function("phi", [s_vars], [phi, phi_hess])
+        W_v = np.diag(c.w_v)
+        W_u = np.diag(c.w_u)
+        w_s = c.slack_weight
+
+        # Decision variables, stage-ordered for HPIPM's structure: [x0, u0, x1, u1, ..., x_N] with
+        # u_k = [a_k (3), sd_{k+1}, sz_{k+1}] (>= 0: slacks of the distance (m^2) and altitude (m) bands
+        # at stage k+1). Constraints per stage k: the gap x_{k+1} - F(x_k, u_k) (12 rows), then the bands
+        # at stage k+1 written on F(x_k, u_k) (4 rows), so each row involves only stage k (and x_{k+1}
+        # in the gap). x_0 is fixed by its bounds (set per solve).
+        X = [ca.SX.sym(f"x{k}", NX) for k in range(N + 1)]
+        U = [ca.SX.sym(f"u{k}", NU + NSLACK) for k in range(N)]
+        P_x0 = ca.SX.sym("p_x0", NX)
+        P_t = ca.SX.sym("p_t", 3, N + 1)
+        inf = np.inf
+        vmax, umax = np.array(c.v_max_m_s), np.array(c.u_max_m_s2)
+        w, lbw, ubw, hess_blocks = [], [], [], []
+        g, lbg, ubg = [], [], []
+        J = 0
+        for k in range(N + 1):
+            w.append(X[k])
+            if k == 0:
+                lbw += [0.0] * NX  # replaced by x0 per solve
+                ubw += [0.0] * NX
+            else:
+                lbw += [-inf, -inf, -inf, *(-vmax)] + [-inf] * 6
+                ubw += [inf, inf, inf, *vmax] + [inf] * 6
+            phi_k, hphi_k = phi_f(X[k][6:])
+            J += self.w_p * phi_k + X[k][3:6].T @ W_v @ X[k][3:6]
+            hx = ca.SX(NX, NX)  # structurally sparse
+            hx[3:6, 3:6] = ca.diag(2 * np.array(c.w_v))
+            hx[6:, 6:] = self.w_p * hphi_k
+            hess_blocks.append(hx)
+            if k == N:
+                break
+            a_k, sd, sz = U[k][:NU], U[k][NU], U[k][NU + 1]
+            w.append(U[k])
+            lbw += [*(-umax), 0.0, 0.0]
+            ubw += [*umax, inf, inf]
+            J += a_k.T @ W_u @ a_k + w_s * (sd + sd**2 + sz + sz**2)
+            hess_blocks.append(ca.diag(ca.SX([*(2 * np.array(c.w_u)), 2 * w_s, 2 * w_s])))
+            x_next = F(X[k], a_k, P_t[:, k], P_t[:, k + 1])
+            rel = x_next[:3] - P_t[:, k + 1]
+            d2 = ca.dot(rel, rel)
+            g += [X[k + 1] - x_next, d2 + sd, d2 - sd, x_next[2] + sz, x_next[2] - sz]
+            lbg += [0.0] * NX + [c.d_min_m**2, -inf, c.z_min_m, -inf]
+            ubg += [0.0] * NX + [inf, c.d_max_m**2, inf, c.z_max_m]
+
+        wv = ca.vertcat(*w)
+        pv = ca.vertcat(P_x0, ca.vec(P_t))
+        gv = ca.vertcat(*g)
+        nw = int(wv.numel())
+        # objective-only convexified Hessian, block-diagonal in the variable order above
+        H = ca.diagcat(*hess_blocks) + _REG * ca.SX.eye(nw)
+        lam_f = ca.SX.sym("lam_f")
+        lam_g = ca.SX.sym("lam_g", int(gv.numel()))
+        hess_lag = ca.Function("hess_lag", [wv, pv, lam_f, lam_g], [lam_f * H], ["x", "p", "lam_f", "lam_g"],
+                               ["hess_gamma_x_x"])
+
+        stage = NX + NU + NSLACK
+        self._idx_x = np.array([np.arange(k * stage, k * stage + NX) for k in range(N + 1)])
+        self._idx_u = np.array([np.arange(k * stage + NX, k * stage + NX + NU) for k in range(N)])
+        self._idx_s = np.array([k * stage + NX + NU for k in range(N)])  # distance slacks (m^2)
+        self._idx_sz = self._idx_s + 1  # altitude slacks (m)
+        self._lbw, self._ubw = np.array(lbw), np.array(ubw)
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        self._nw, self._ng = nw, int(gv.numel())
+
+        # Real-time iteration: one linearisation (objective gradient, constraints, their Jacobian and
+        # the convexified objective Hessian) and one structured QP (HPIPM) per call.
+        self._lin = ca.Function(
+            "ot_mpc_lin", [wv, pv], [ca.gradient(J, wv), gv, ca.jacobian(gv, wv), H],
+            ["w", "p"], ["grad_f", "g", "jac_g", "hess"],
+        )
+        self.codegen_used, self.codegen_message = False, "codegen off"
+        if c.codegen:
+            self._lin, self.codegen_used, self.codegen_message = _compiled(self._lin)
+        qp_opts = {
+            "error_on_fail": False, "print_time": False,
+            "N": N, "nx": [NX] * (N + 1), "nu": [NU + NSLACK] * N + [0], "ng": [4] * N + [0],
+            "hpipm": {  # residual tolerances 1e-6: the defaults (1e-8) are not reached within iter_max here
+                "mode": "balance", "iter_max": 50,
+                "res_g_max": 1e-6, "res_b_max": 1e-6, "res_d_max": 1e-6, "res_m_max": 1e-6,
+            },
+        }
+        self._qp = ca.conic("ot_mpc_qp", "hpipm", {"h": H.sparsity(), "a": self._lin.sparsity_out("jac_g")}, qp_opts)
+        self._nlp = None
+        if self.mode == "converge":
+            self._nlp = ca.nlpsol(
+                "ot_mpc", "sqpmethod", {"x": wv, "p": pv, "f": J, "g": gv},
+                {
+                    "qpsol": "hpipm", "qpsol_options": qp_opts,
+                    "hess_lag": hess_lag, "max_iter": c.max_iter, "tol_pr": 1e-6, "tol_du": 1e-4,
+                    "print_header": False, "print_iteration": False, "print_status": False,
+                    "print_time": False, "error_on_fail": False,
+                },
+            )
+
+    # ------------------------------------------------------------------ solve
+    def reset(self) -> None:
+        """Forget the warm start (e.g. after the object was lost)."""
+        self._warm = self._t_prev = None
+
+    def _failed(self, message: str, t0: float, iterations: int = 0) -> PlanResult:
+        self.reset()
+        N = self.n
+        return PlanResult(
+            PlanStatus.FAILED, np.full(NU, np.nan), np.full((N + 1, NX), np.nan), np.full((N, NU), np.nan),
+            time.perf_counter() - t0, iterations, message,
+        )
+
+    def _initial_guess(self, x0s: np.ndarray, pt: np.ndarray, t_s: float | None) -> np.ndarray:
+        """Warm start: the previous controls shifted by the time elapsed since the last solve (one stage
+        when ``t_s`` is not given), states rolled out from the current state with them (so the guess
+        is dynamically consistent and S stays physical), slacks set to the band violation."""
+        N = self.n
+        U = np.zeros((N, NU))
+        if self._warm is not None:
+            us = self._warm[self._idx_u]
+            shift = 1.0 if t_s is None or self._t_prev is None else (t_s - self._t_prev) / self.dt_s
+            tau = np.clip(np.arange(N) + max(shift, 0.0), 0.0, N - 1)
+            lo = np.floor(tau).astype(int)
+            hi = np.minimum(lo + 1, N - 1)
+            frac = (tau - lo)[:, None]
+            U = (1.0 - frac) * us[lo] + frac * us[hi]
+        X = np.asarray(self._rollout(x0s, U.T, pt[:-1].T, pt[1:].T)).T  # (N, 12), scaled
+        X = np.vstack([x0s, X])
+        w = np.zeros(self._nw)
+        w[self._idx_x] = X
+        w[self._idx_u] = U
+        d2 = np.sum((X[1:, :3] - pt[1:]) ** 2, axis=1)
+        c = self.cfg
+        w[self._idx_s] = np.maximum(0.0, np.maximum(c.d_min_m**2 - d2, d2 - c.d_max_m**2))
+        w[self._idx_sz] = np.maximum(0.0, np.maximum(c.z_min_m - X[1:, 2], X[1:, 2] - c.z_max_m))
+        return w
+
+    def solve(self, x0: np.ndarray, p_t_pred_w_m: np.ndarray, t_s: float | None = None) -> PlanResult:
+        """One control cycle: plan from the state ``x0`` (12,) against p_T,k* ``p_t_pred_w_m`` (N+1, 3).
+
+        ``t_s`` (s) is the caller's clock; the warm start is shifted by the time since the previous
+        solve (by one stage dt when not given).
+
+        Never raises for bad numbers: non-finite or malformed input, a non-positive-definite S, a QP
+        failure or a non-finite solution give ``PlanStatus.FAILED`` (and reset the warm start).
+        """
+        t0 = time.perf_counter()
+        N = self.n
+        x0 = np.asarray(x0, float).ravel()
+        pt = np.asarray(p_t_pred_w_m, float)
+        if x0.shape != (NX,) or pt.shape != (N + 1, 3):
+            return self._failed(f"bad input shapes x0 {x0.shape}, p_t {pt.shape}; want ({NX},), ({N + 1}, 3)", t0)
+        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(pt))):
+            return self._failed("non-finite state or object prediction", t0)
+        lam, vecs = np.linalg.eigh(unvech(x0[6:]))
+        if lam[0] <= 0.0:
+            return self._failed("information matrix S is not positive definite", t0)
+        # Information above 1 / (q h) is forgotten within one RK4 substep h (exactly, S(h) < 1/(q h)),
+        # and would make the explicit RK4 of S' = -S Q S unstable: clamp it for the prediction.
+        clamped = bool(lam[-1] > self._info_max)
+        if clamped:
+            x0 = x0.copy()
+            x0[6:] = vech((vecs * np.minimum(lam, self._info_max)) @ vecs.T)
+        x0s = x0 / self._scale
+        w0 = self._initial_guess(x0s, pt, t_s)
+        lbw, ubw = self._lbw.copy(), self._ubw.copy()
+        lbw[self._idx_x[0]] = ubw[self._idx_x[0]] = x0s  # x_0 = x(t)
+        p = np.concatenate([x0, pt.ravel()])  # ca.vec of the 3 x (N+1) parameter = row-major (N+1, 3)
+        try:
+            if self._nlp is None:
+                w, iters, ok, ret = self._rti_step(w0, p, lbw, ubw)
+            else:
+                w, iters, ok, ret = self._converge(w0, p, lbw, ubw)
+        except RuntimeError as exc:  # CasADi raises on evaluation errors
+            return self._failed(f"solver error: {exc}", t0)
+        if not np.all(np.isfinite(w)):
+            return self._failed(f"non-finite solution ({ret})", t0, iters)
+        if ok is None:
+            return self._failed(f"solver failed: {ret}", t0, iters)
+        status = PlanStatus.OK if ok else PlanStatus.NOT_CONVERGED
+        xs = w[self._idx_x] * self._scale
+        us = w[self._idx_u]
+        umax = np.array(self.cfg.u_max_m_s2)
+        u0 = np.clip(us[0], -umax, umax)
+        tr_p = _trace_inverse(xs[:, 6:])
+        self._warm, self._t_prev = w, t_s
+        return PlanResult(
+            status, u0, xs, us, time.perf_counter() - t0, iters, "" if ok else ret,
+            extras={
+                "path_w_m": xs[:, :3].copy(),
+                "tr_p_pred_m2": tr_p,
+                "distance_m": np.linalg.norm(xs[:, :3] - pt, axis=1),
+                "slack_max_m2": float(w[self._idx_s].max()),
+                "altitude_slack_max_m": float(w[self._idx_sz].max()),
+                "info_clamped": clamped,
+            },
+        )
+
+    def _rti_step(
+        self, w0: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray
+    ) -> tuple[np.ndarray, int, bool | None, str]:
+        """One SQP step: linearise at w0, solve the QP for the step, take it in full."""
+        grad, g, jac, hess = self._lin(w0, p)
+        g = np.asarray(g).ravel()
+        sol = self._qp(
+            h=hess, g=grad, a=jac, lba=self._lbg - g, uba=self._ubg - g, lbx=lbw - w0, ubx=ubw - w0,
+        )
+        st = self._qp.stats()
+        ret = str(st.get("return_status", ""))
+        if not st.get("success", False):
+            return w0, 1, None, f"QP failed: HPIPM status {ret} ({_HPIPM_STATUS.get(ret, 'unknown')})"
+        return w0 + np.asarray(sol["x"]).ravel(), 1, True, ret
+
+    def _converge(
+        self, w0: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray
+    ) -> tuple[np.ndarray, int, bool | None, str]:
+        """SQP with line search to convergence (reference mode)."""
+        sol = self._nlp(x0=w0, p=p, lbx=lbw, ubx=ubw, lbg=self._lbg, ubg=self._ubg)
+        st = self._nlp.stats()
+        ret = str(st.get("return_status", ""))
+        ok = True if st.get("success") else False if st.get("unified_return_status") == "SOLVER_RET_LIMITED" else None
+        return np.asarray(sol["x"]).ravel(), int(st.get("iter_count", 0)), ok, ret
+
+
+def _trace_inverse(vech_s: np.ndarray) -> np.ndarray:
+    """tr S^-1 (m^2) for each row vech(S) of ``vech_s`` (n, 6); inf where S is not positive definite."""
+    S = vech_s[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
+    lam = np.linalg.eigvalsh(S)
+    with np.errstate(divide="ignore"):
+        return np.where(lam[:, 0] > 0, np.sum(1.0 / np.abs(lam), axis=1), np.inf)
+
+
+def _compiled(fn: ca.Function) -> tuple[ca.Function, bool, str]:
+    """``fn`` compiled to C (-O1) once and cached on disk, keyed by a hash of the function.
+
+    Falls back to ``fn`` itself (with the reason) when no compiler is present or compilation fails.
+    Cache directory: ``$SLOT_COMPANION_CACHE`` or ``~/.cache/slot-companion``.
+    """
+    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    if cc is None:
+        return fn, False, "no C compiler found; using the uncompiled solver"
+    key = hashlib.sha256(fn.serialize().encode()).hexdigest()[:16]
+    name = f"{fn.name()}_{key}"
+    cache = Path(os.environ.get("SLOT_COMPANION_CACHE", Path.home() / ".cache" / "slot-companion"))
+    lib = cache / f"{name}.so"
+    try:
+        if not lib.exists():
+            cache.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory() as tmp:
+                gen = ca.CodeGenerator(f"{name}.c")
+                gen.add(fn)
+                gen.generate(tmp + os.sep)
+                tmp_lib = Path(tmp) / lib.name
+                subprocess.run(
+                    [cc, "-O1", "-fPIC", "-shared", str(Path(tmp) / f"{name}.c"), "-o", str(tmp_lib), "-lm"],
+                    check=True, capture_output=True, timeout=900,
+                )
+                shutil.copy(str(tmp_lib), str(lib) + ".tmp")
+                os.replace(str(lib) + ".tmp", lib)  # atomic: concurrent builders never load a partial file
+        return ca.external(fn.name(), str(lib)), True, f"compiled {lib}"
+    except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
+        return fn, False, f"code generation failed ({type(exc).__name__}: {exc}); using the uncompiled solver"
+
+
+def bench(config: Config, rng: np.random.Generator) -> dict:
+    """``slot-companion bench`` entry: per-cycle OT-MPC solve time over >= 500 closed-loop cycles.
+
+    Runs the point-mass chase (ellipse, 100 Hz control, RTI unless configured otherwise) and times
+    every solve; reports the one-time build time too.
+    """
+    from ..evaluation.bench import timing_summary
+    from ..evaluation.chase import run_chase
+
+    t0 = time.perf_counter()
+    planner = OtMpc(config)
+    build_s = time.perf_counter() - t0
+    rate_hz = config.runtime.control_rate_hz
+    result = run_chase(config, "ellipse", max(6.0, 600 / rate_hz), rng, planner=planner, settle_s=1.0)
+    out = timing_summary(result.solve_time_s)
+    out.update(
+        build_s=round(build_s, 3), mode=config.ot_mpc.mode, objective=config.ot_mpc.objective,
+        codegen=planner.codegen_used, failed=result.n_failed, mean_tr_p_m2=round(result.mean_tr_p_m2, 5),
+        mean_distance_m=round(result.mean_distance_m, 3),
+    )
+    return out

@@ -1,0 +1,142 @@
+"""OT-MPC (11): build, one solve, result fields, failures reported (not raised), naive path, warm start."""
+
+import numpy as np
+import pytest
+
+from slot_companion.config import load_config
+from slot_companion.estimation.measurement import fim_world
+from slot_companion.planning.ot_mpc import OtMpc, unvech, vech
+from slot_companion.planning.result import PlanStatus
+
+
+@pytest.fixture(scope="module")
+def mpc():
+    return OtMpc(load_config())
+
+
+def _state(p_b=(-0.7, 0.0, 1.5), v_b=(0.0, 0.0, 0.0), p_t=(0.0, 0.0, 0.0)):
+    S = 0.2 * fim_world(np.array(p_b), np.array(p_t), 0.04, 4e-4) + np.eye(3)
+    return np.concatenate([p_b, v_b, vech(S)])
+
+
+def _static(mpc, p_t=(0.0, 0.0, 0.0)):
+    return np.tile(p_t, (mpc.n + 1, 1))
+
+
+def test_vech_round_trip_follows_eq_9():
+    S = np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 5.0], [3.0, 5.0, 6.0]])
+    np.testing.assert_array_equal(vech(S), [1, 2, 3, 4, 5, 6])
+    np.testing.assert_array_equal(unvech(vech(S)), S)
+
+
+def test_one_solve_gives_a_complete_finite_result(mpc):
+    cfg = load_config().ot_mpc
+    res = mpc.solve(_state(), _static(mpc), 0.0)
+    assert res.status is PlanStatus.OK and res.usable and res.iterations == 1
+    N = cfg.horizon_steps
+    assert res.u0.shape == (3,) and res.x_pred.shape == (N + 1, 12) and res.u_pred.shape == (N, 3)
+    assert res.extras["path_w_m"].shape == (N + 1, 3)
+    np.testing.assert_allclose(res.extras["path_w_m"][0], [-0.7, 0.0, 1.5], atol=1e-9)
+    assert np.all(np.isfinite(res.x_pred)) and np.all(np.abs(res.u0) <= np.array(cfg.u_max_m_s2) + 1e-9)
+    assert np.all(np.abs(res.x_pred[1:, 3:6]) <= np.array(cfg.v_max_m_s) + 1e-6)
+    assert np.all(res.x_pred[1:, 2] >= cfg.z_min_m - 1e-6) and np.all(res.x_pred[1:, 2] <= cfg.z_max_m + 1e-6)
+    # information grows along the plan (measurements keep coming), and tr P is reported
+    tr_p = res.extras["tr_p_pred_m2"]
+    assert tr_p[-1] < tr_p[0] and res.solve_time_s > 0
+    # the plan keeps the band, up to the linearisation of one RTI step
+    d = res.extras["distance_m"][1:]
+    assert np.all(d > cfg.d_min_m - 0.05) and np.all(d < cfg.d_max_m + 0.05)
+
+
+@pytest.mark.parametrize(
+    "x0,pt,why",
+    [
+        ("nan_state", None, "non-finite"),
+        (None, "nan_object", "non-finite"),
+        ("indefinite_S", None, "positive definite"),
+        ("short", None, "shape"),
+    ],
+)
+def test_bad_input_gives_failed_not_an_exception(mpc, x0, pt, why):
+    state, obj = _state(), _static(mpc)
+    if x0 == "nan_state":
+        state[0] = np.nan
+    elif x0 == "indefinite_S":
+        state[6:] = vech(-np.eye(3))
+    elif x0 == "short":
+        state = state[:5]
+    if pt == "nan_object":
+        obj[3, 1] = np.inf
+    res = mpc.solve(state, obj, 0.0)
+    assert res.status is PlanStatus.FAILED and not res.usable
+    assert why in res.message
+    assert np.all(np.isnan(res.u0))  # never a silent control
+
+
+def test_infeasible_start_is_reported_not_raised():
+    """Far too fast towards the object and the altitude floor: the state bounds cannot all hold."""
+    mpc = OtMpc(load_config())
+    res = mpc.solve(_state(p_b=(-1.0, 0.0, 0.81), v_b=(30.0, 0.0, -30.0)), _static(mpc), 0.0)
+    assert res.status is PlanStatus.FAILED and not res.usable
+    assert "infeasible" in res.message and np.all(np.isnan(res.u0))
+    # the planner recovers on the next, feasible state
+    assert mpc.solve(_state(), _static(mpc), 0.01).status is PlanStatus.OK
+
+
+def test_naive_chasing_is_the_same_problem_with_w_p_zero():
+    naive = OtMpc(load_config(overrides=["ot_mpc.w_p=0"]))
+    res = naive.solve(_state(), _static(naive), 0.0)
+    assert res.status is PlanStatus.OK
+    # at rest inside the band (d = 1.66 m) with no information term there is nothing to gain by moving
+    np.testing.assert_allclose(res.u0, 0.0, atol=1e-3)
+    assert np.max(np.abs(res.extras["path_w_m"] - [-0.7, 0.0, 1.5])) < 1e-3
+    # outside the band the naive chaser still closes in
+    far = naive.solve(_state(p_b=(-3.0, 0.0, 1.5)), _static(naive), 0.0)
+    assert far.status is PlanStatus.OK and far.u0[0] > 0.5
+
+
+def test_warm_start_is_the_previous_plan_shifted_in_time():
+    mpc = OtMpc(load_config())
+    x0, pt = _state(), _static(mpc)
+    first = mpc.solve(x0, pt, 0.0)
+    w_shift = mpc._initial_guess(x0 / mpc._scale, pt, mpc.dt_s)  # one full stage later
+    np.testing.assert_allclose(w_shift[mpc._idx_u[:-1]], first.u_pred[1:], atol=1e-12)
+    np.testing.assert_allclose(w_shift[mpc._idx_u[-1]], first.u_pred[-1], atol=1e-12)
+    w_half = mpc._initial_guess(x0 / mpc._scale, pt, 0.5 * mpc.dt_s)
+    np.testing.assert_allclose(w_half[mpc._idx_u[0]], 0.5 * (first.u_pred[0] + first.u_pred[1]), atol=1e-12)
+    # the converged solution (converge mode) is a fixed point of the RTI step (same problem, same Hessian model)
+    conv = OtMpc(load_config(overrides=["ot_mpc.mode=converge"]))
+    ref = conv.solve(x0, pt, 0.0)
+    assert ref.status is PlanStatus.OK and ref.iterations > 1
+    mpc._warm, mpc._t_prev = conv._warm, 0.0
+    res = mpc.solve(x0, pt, 0.0)  # no time elapsed: no shift
+    np.testing.assert_allclose(res.u_pred, ref.u_pred, atol=2e-3)
+    mpc.reset()
+    assert mpc._warm is None
+
+
+def test_codegen_falls_back_to_the_uncompiled_solver_without_a_compiler(monkeypatch):
+    import slot_companion.planning.ot_mpc as ot_mpc
+
+    monkeypatch.setattr(ot_mpc.shutil, "which", lambda name: None)
+    mpc = OtMpc(load_config(overrides=["ot_mpc.codegen=true"]))
+    assert not mpc.codegen_used and "no C compiler" in mpc.codegen_message
+    assert mpc.solve(_state(), _static(mpc), 0.0).status is PlanStatus.OK
+
+
+def test_codegen_falls_back_when_compilation_fails(monkeypatch, tmp_path):
+    monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
+    monkeypatch.setenv("SLOT_COMPANION_CACHE", str(tmp_path))
+    mpc = OtMpc(load_config(overrides=["ot_mpc.codegen=true"]))
+    assert not mpc.codegen_used and "code generation failed" in mpc.codegen_message
+    assert not list(tmp_path.glob("*.so"))  # nothing half-written left in the cache
+    assert mpc.solve(_state(), _static(mpc), 0.0).status is PlanStatus.OK
+
+
+def test_below_the_altitude_band_it_still_plans_a_climb():
+    """Take-off: the vehicle starts under z_min; the soft band gives a usable climbing plan, not FAILED."""
+    mpc = OtMpc(load_config())
+    res = mpc.solve(_state(p_b=(-1.4, 0.0, 0.3), v_b=(0.0, 0.0, 0.2)), _static(mpc), 0.0)
+    assert res.status is PlanStatus.OK
+    assert res.u0[2] > 0.5 and res.x_pred[-1, 2] > res.x_pred[0, 2] + 0.2
+    assert res.extras["altitude_slack_max_m"] > 0.0
