@@ -116,9 +116,9 @@ def test_warm_start_is_the_previous_plan_shifted_in_time():
 
 
 def test_codegen_falls_back_to_the_uncompiled_solver_without_a_compiler(monkeypatch):
-    import slot_companion.planning.ot_mpc as ot_mpc
+    import slot_companion.planning.codegen as codegen
 
-    monkeypatch.setattr(ot_mpc.shutil, "which", lambda name: None)
+    monkeypatch.setattr(codegen.shutil, "which", lambda name: None)
     mpc = OtMpc(load_config(overrides=["ot_mpc.codegen=true"]))
     assert not mpc.codegen_used and "no C compiler" in mpc.codegen_message
     assert mpc.solve(_state(), _static(mpc), 0.0).status is PlanStatus.OK

@@ -34,19 +34,14 @@ uncompiled function when no compiler is present or compilation fails.
 
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
 import time
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from ..config import Config
 from ..estimation.information_filter import information_rate_hz
+from .codegen import compile_cached
 from .result import PlanResult, PlanStatus
 
 NX, NU = 12, 3
@@ -273,7 +268,7 @@ class OtMpc:
         )
         self.codegen_used, self.codegen_message = False, "codegen off"
         if c.codegen:
-            self._lin, self.codegen_used, self.codegen_message = _compiled(self._lin)
+            self._lin, self.codegen_used, self.codegen_message = compile_cached(self._lin)
         qp_opts = {
             "error_on_fail": False, "print_time": False,
             "N": N, "nx": [NX] * (N + 1), "nu": [NU + NSLACK] * N + [0], "ng": [4] * N + [0],
@@ -426,38 +421,6 @@ def _trace_inverse(vech_s: np.ndarray) -> np.ndarray:
     lam = np.linalg.eigvalsh(S)
     with np.errstate(divide="ignore"):
         return np.where(lam[:, 0] > 0, np.sum(1.0 / np.abs(lam), axis=1), np.inf)
-
-
-def _compiled(fn: ca.Function) -> tuple[ca.Function, bool, str]:
-    """``fn`` compiled to C (-O1) once and cached on disk, keyed by a hash of the function.
-
-    Falls back to ``fn`` itself (with the reason) when no compiler is present or compilation fails.
-    Cache directory: ``$SLOT_COMPANION_CACHE`` or ``~/.cache/slot-companion``.
-    """
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    if cc is None:
-        return fn, False, "no C compiler found; using the uncompiled solver"
-    key = hashlib.sha256(fn.serialize().encode()).hexdigest()[:16]
-    name = f"{fn.name()}_{key}"
-    cache = Path(os.environ.get("SLOT_COMPANION_CACHE", Path.home() / ".cache" / "slot-companion"))
-    lib = cache / f"{name}.so"
-    try:
-        if not lib.exists():
-            cache.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory() as tmp:
-                gen = ca.CodeGenerator(f"{name}.c")
-                gen.add(fn)
-                gen.generate(tmp + os.sep)
-                tmp_lib = Path(tmp) / lib.name
-                subprocess.run(
-                    [cc, "-O1", "-fPIC", "-shared", str(Path(tmp) / f"{name}.c"), "-o", str(tmp_lib), "-lm"],
-                    check=True, capture_output=True, timeout=900,
-                )
-                shutil.copy(str(tmp_lib), str(lib) + ".tmp")
-                os.replace(str(lib) + ".tmp", lib)  # atomic: concurrent builders never load a partial file
-        return ca.external(fn.name(), str(lib)), True, f"compiled {lib}"
-    except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
-        return fn, False, f"code generation failed ({type(exc).__name__}: {exc}); using the uncompiled solver"
 
 
 def bench(config: Config, rng: np.random.Generator) -> dict:

@@ -41,6 +41,7 @@ import numpy as np
 
 from ..config import Config
 from ..geometry import quat_to_euler, quat_to_rot, rot_to_quat
+from .codegen import compile_cached
 from .quadrotor_model import QuadrotorModel
 from .result import PlanResult, PlanStatus
 
@@ -388,16 +389,6 @@ class WholeBodyOcp:
             "gimbal_rate_sp_rad_s": thr_c,
             "setpoint_clipped": bool(clipped),
         }
-
-
-def compile_cached(fn: ca.Function) -> tuple[ca.Function, bool, str]:
-    """``fn`` compiled to C and cached on disk (keyed by a hash of the function), or ``fn`` itself with
-    the reason when that is not possible. Uses OT-MPC's compiler cache (one cache for the project)."""
-    try:
-        from .ot_mpc import _compiled
-    except ImportError as exc:
-        return fn, False, f"no code generator ({exc}); using the uncompiled solver"
-    return _compiled(fn)
 
 
 def attitude_from_thrust_axis(z_b_w: np.ndarray, yaw_rad: float, max_tilt_rad: float) -> tuple[np.ndarray, bool]:
