@@ -70,6 +70,52 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_FAILED if any("error" in e for e in result.values()) else EXIT_OK
 
 
+def _eval_args(parser: argparse.ArgumentParser) -> None:
+    from .evaluation.lockstep import add_eval_args
+
+    _add_config_args(parser)
+    add_eval_args(parser)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from .evaluation.lockstep import cmd_eval as run_eval
+
+    return run_eval(args, config_from_args(args))
+
+
+def _run_args(parser: argparse.ArgumentParser) -> None:
+    _add_config_args(parser)
+    parser.add_argument("--url", default=None, help="MAVLink URL, e.g. udpin:0.0.0.0:14540 [mavlink.url]")
+    parser.add_argument(
+        "--camera", default="sitl://127.0.0.1:5600", metavar="URL",
+        help="frame source: sitl://HOST:PORT, sitl+unix:///path, device:N, folder:///path, a stream URL, or none",
+    )  # fmt: skip
+    parser.add_argument("--duration", type=float, default=60.0, help="s in OFFBOARD before landing; 0 = until stopped")
+    parser.add_argument("--log-dir", default=None, help="flight-log directory [runtime.log_dir]")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the planners' random sampling")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .runtime.daemon import run_command
+
+    return run_command(config_from_args(args), args)
+
+
+def _fly_args(parser: argparse.ArgumentParser) -> None:
+    _add_config_args(parser)
+    parser.add_argument("--scenario", default="ellipse", help="SITL scenario name or YAML path [ellipse]")
+    parser.add_argument("--duration", type=float, default=20.0, help="s of tracking in OFFBOARD [20]")
+    parser.add_argument("--seed", type=int, default=None, help="seed of the SITL noise and planners [scenario's]")
+    parser.add_argument("--log-dir", default=None, help="flight and ground-truth log directory [runtime.log_dir]")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    from .runtime.sitl_mission import fly_command
+
+    return fly_command(config_from_args(args), args)
+
+
 #: subcommand -> (help, argument adder, handler); later modules add theirs here.
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[..., int]]] = {
     "check-config": (
@@ -81,6 +127,21 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
         "time the numeric cores on this machine",
         _bench_args,
         cmd_bench,
+    ),
+    "run": (
+        "the companion service: connect to the autopilot, fly the mission (what systemd runs)",
+        _run_args,
+        cmd_run,
+    ),
+    "fly": (
+        "the SITL mission: start the bundled SITL, fly the companion against it, summarise both logs",
+        _fly_args,
+        cmd_fly,
+    ),
+    "eval": (
+        "fly a scenario in the in-process SITL in lockstep (simulated clock) and score it",
+        _eval_args,
+        cmd_eval,
     ),
 }
 

@@ -214,3 +214,15 @@ def test_view_planner_and_sl_mpc_turn_toward_features_keeping_the_object_in_view
     tr1 = planner.info.trace(veh.R_w_c[:, 0], veh.pos_w_m, feats, obj)[0]
     assert tr1 > 1.5 * tr0 and tr1 > cfg.view_planner.trace_min
     assert max(off_axis) < cfg.camera.fov_rad
+
+
+def test_warm_start_shift_longer_than_two_steps_holds_the_last_input():
+    """A late solve (control ticks skipped under load) shifts the plan past its end without an error."""
+    cfg = load_config()
+    mpc = SlMpc(cfg)
+    mpc.ocp._U = np.arange(mpc.N, dtype=float)[:, None] * np.ones((1, mpc.model.nu))
+    for elapsed_s in (0.0, 0.25, 0.55, mpc.N * mpc.dt_s - 1e-6):
+        U, warm = mpc.ocp._input_guess(elapsed_s)
+        assert warm and U.shape == (mpc.N, mpc.model.nu) and np.all(np.isfinite(U))
+        shift = elapsed_s / mpc.dt_s
+        np.testing.assert_allclose(U[:, 0], np.minimum(np.arange(mpc.N) + shift, mpc.N - 1), atol=1e-9)

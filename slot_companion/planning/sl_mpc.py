@@ -230,11 +230,11 @@ class WholeBodyOcp:
         held), or hover inputs when there is none or it has run out. Returns (U, warm)."""
         if self._U is None or elapsed_s is None or not 0.0 <= elapsed_s < self.N * self.dt_s:
             return np.tile(self.model.hover_input(), (self.N, 1)), False
-        U_ext = np.vstack([self._U, self._U[-1:], self._U[-1:]])
         s = np.arange(self.N) + elapsed_s / self.dt_s
         i = np.floor(s).astype(int)
         a = (s - i)[:, None]
-        return (1 - a) * U_ext[i] + a * U_ext[i + 1], True
+        last = self.N - 1  # beyond the plan the last input is held
+        return (1 - a) * self._U[np.minimum(i, last)] + a * self._U[np.minimum(i + 1, last)], True
 
     # ------------------------------------------------------------------ solve
     def _failed(self, message: str, t0: float) -> PlanResult:

@@ -1,0 +1,438 @@
+"""The one synchronous control cycle of slot-companion: perception -> estimation -> OT-MPC -> views -> SL-MPC.
+
+Driven by the asyncio daemon (wall clock, MAVLink) and by the lockstep evaluator (simulated clock,
+in-process SITL); never write the orchestration twice. Interface as agreed in
+``pipeline-interface.md``; one backward-compatible addition: ``Pipeline(config, rng=None, *,
+planner_clock=None)``. ``planner_clock`` (seconds) is only what the view planner's time budget is
+measured with (default ``time.perf_counter``, a real-time safeguard for the daemon); the lockstep
+evaluator passes a constant clock so that its runs do not depend on wall time (the planner's
+``max_samples`` cap bounds the work instead). ``Setpoint`` is defined in ``runtime.supervisor``
+and re-exported here.
+
+One :meth:`Pipeline.step` (frames: world ENU, body FLU, quaternions w x y z):
+
+1. No vehicle state yet -> no setpoint. A malformed / non-finite state -> the supervisor's hover
+   setpoint at the last good heading (none before the first good state); status ``invalid_state``.
+2. The object estimators (information filter (7) + constant-velocity Kalman predictor) are
+   advanced to ``t_s``.
+3. A new frame: object measurement z, V ((5a), (6)) with the camera attitude from the vehicle
+   state and gimbal angles; visual odometry (the object's image region excluded; started at the
+   first frame from the autopilot pose); VO inlier landmarks -> feature map, in the frame the
+   planners fly in (with ``state_source: autopilot`` each frame's landmarks are placed relative to
+   the autopilot's camera pose, so that VO drift does not move the map); z, V -> filter and
+   predictor, at the camera position of the selected state source.
+4. The state the planners fly on: ``runtime.state_source`` (``estimation.state_source``). With
+   ``vision`` and VO lost / stale, status ``nav_invalid``: a position hold flown on the autopilot's own
+   state (no OT-MPC; the camera stays on the object while it is tracked); without a fresh autopilot
+   state either, the supervisor's level hover-thrust setpoint.
+5. Object tracked (not lost): OT-MPC (11) on the predicted object path p_T,k* -> path p_b,k*
+   (a failed solve: the previous path shifted, for up to ``failsafe.max_consecutive_solver_failures``
+   cycles, then a position hold). The view planner at ``runtime.view_planner_rate_hz`` on that path
+   and the feature map -> view sequence c_k* (shifted by the elapsed time between planning calls).
+   Object never seen (``search``) or lost (``lost``): hold the position where that began; the camera
+   looks at the predictor's constant-velocity extrapolation for ``LOST_LOOK_S`` (lost), then sweeps
+   its azimuth at ``SEARCH_SWEEP_RAD_S`` at the elevation of a point on the ground ``d_mid`` away.
+6. SL-MPC (20) on path + views, or PAMPC (``runtime.low_level: pampc``) on the path + the predicted
+   object (the look target while searching) -> attitude, body rates, thrust, gimbal; the supervisor
+   turns that into a finite, bounded :class:`Setpoint` (fallbacks on failure).
+
+The status dict (JSON-able) reports every stage; see :meth:`Pipeline.step`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..config import Config
+from ..estimation.information_filter import EstimatorInputError, ObjectInformationFilter
+from ..estimation.predictor import ConstantVelocityPredictor
+from ..estimation.state_source import NavState, select_nav_state
+from ..estimation.visual_odometry import VisualOdometry, VoEstimate
+from ..geometry import gimbal_rotation, quat_to_euler, quat_to_rot
+from ..perception.feature_map import FeatureMap
+from ..perception.frames import Frame
+from ..perception.object_detector import ObjectMeasurement, ObjectPerception
+from ..planning.ot_mpc import OtMpc, vech
+from ..planning.pampc import Pampc
+from ..planning.result import PlanResult, PlanStatus
+from ..planning.sl_mpc import SlMpc
+from ..planning.view_planner import ViewPlanner
+from .supervisor import Setpoint, Supervisor, resample_rows
+
+__all__ = ["CycleInputs", "CycleOutputs", "Pipeline", "Setpoint", "VehicleState"]
+
+#: rad/s, azimuth sweep of the camera while searching for the object (a full turn in ~16 s)
+SEARCH_SWEEP_RAD_S = 0.4
+#: s, after losing the object the camera follows its extrapolated estimate this long before sweeping
+LOST_LOOK_S = 3.0
+#: m, height of the object's reference point assumed while searching (the SITL robot's centre)
+SEARCH_TARGET_Z_M = 0.1
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """What the autopilot (or the vision state source) says now (world ENU, body FLU)."""
+
+    t_s: float
+    pos_w_m: np.ndarray
+    vel_w_m_s: np.ndarray
+    q_wb: np.ndarray
+    omega_b_rad_s: np.ndarray
+    gimbal_angles_rad: np.ndarray
+    gimbal_rates_rad_s: np.ndarray
+
+
+@dataclass(frozen=True)
+class CycleInputs:
+    t_s: float
+    vehicle: VehicleState | None
+    frame: Frame | None
+
+
+@dataclass(frozen=True)
+class CycleOutputs:
+    setpoint: Setpoint | None
+    status: dict
+
+
+def _f(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _lst(a) -> list | None:
+    if a is None:
+        return None
+    return [(_f(v)) for v in np.asarray(a, float).reshape(-1)]
+
+
+def _unit_rows(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-9)
+
+
+class Pipeline:
+    """One control cycle per :meth:`step`; every solver is built once here (0.3 s on the development machine)."""
+
+    def __init__(
+        self,
+        config: Config,
+        rng: np.random.Generator | None = None,
+        *,
+        planner_clock: Callable[[], float] | None = None,
+    ) -> None:
+        self.cfg = config
+        self.axes = config.gimbal.axes
+        self.n_g = config.gimbal.n_g
+        self.perception = ObjectPerception.from_config(config)
+        self.vo = VisualOdometry.from_config(config)
+        self.feature_map = FeatureMap.from_config(config.perception)
+        self.ot_mpc = OtMpc(config)
+        self._rng = rng
+        self._planner_clock = planner_clock or time.perf_counter
+        self.view_planner = ViewPlanner(config, rng=rng, clock=self._planner_clock)
+        self.low_level_name = config.runtime.low_level
+        self.low_level: SlMpc | Pampc = SlMpc(config) if self.low_level_name == "sl_mpc" else Pampc(config)
+        self.supervisor = Supervisor(config)
+        oc = config.ot_mpc
+        self.d_mid_m = 0.5 * (oc.d_min_m + oc.d_max_m)
+        self.plan_period_s = 1.0 / config.runtime.view_planner_rate_hz
+        self.reset()
+
+    # ------------------------------------------------------------------ lifecycle
+    def reset(self) -> None:
+        """Forget everything learnt in flight (estimates, map, VO, warm starts, fallbacks)."""
+        oe = self.cfg.object_estimator
+        self.filter = ObjectInformationFilter(oe)
+        self.predictor = ConstantVelocityPredictor(oe)
+        self.feature_map.clear()
+        self.perception.detector.reset()
+        self.vo = VisualOdometry.from_config(self.cfg)
+        self.ot_mpc.reset()
+        self.low_level.reset()
+        rng = self._rng if self._rng is not None else np.random.default_rng(self.cfg.view_planner.seed)
+        self.view_planner.rng = rng
+        self.supervisor.reset()
+        self._t_prev: float | None = None
+        self._last_good: VehicleState | None = None
+        self._vo_started = False
+        self._vo_est: VoEstimate | None = None
+        self._path: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, path (N+1,3), vel (N+1,3))
+        self._ot_failures = 0
+        self._views: tuple[float, np.ndarray] | None = None  # (t_plan, views (N+1, 3) for k = 0..N)
+        self._view_info: dict = {}
+        self._mode = "search"
+        self._hold: tuple[float, np.ndarray, float] | None = None  # (t_start, hold position, sweep azimuth 0)
+        self._lost_target: np.ndarray | None = None
+        self._counts = {"cycles": 0, "frames": 0, "detections": 0, "accepted": 0, "rejected": 0, "invalid_states": 0,
+                        "perception_errors": 0, "ot_failures": 0, "view_plans": 0, "view_infeasible": 0,
+                        "clock_backwards": 0}  # fmt: skip
+
+    # ------------------------------------------------------------------ the cycle
+    def step(self, inputs: CycleInputs) -> CycleOutputs:
+        """One control cycle at ``inputs.t_s`` (the caller's clock). Never raises for bad numbers.
+
+        ``status`` keys: ``t_s``, ``low_level``, ``mode`` (no_state | invalid_time | invalid_state |
+        nav_invalid | search | track | lost), ``frame`` (when one came: detected, fused, range_m, error),
+        ``nav`` (source, valid, p_w_m, fallback), ``ot_mpc`` and ``low_level_plan`` (status, solve_ms,
+        iterations, message; OT-MPC also distance_m, fallback), ``view_planner`` (feasible, samples,
+        min_trace, features, elapsed_ms) and ``view_planned`` (this cycle), ``setpoint_clipped``,
+        ``object`` (seen, lost, time_since_update_s, p_w_m, tr_p_m2, p_pred_w_m, v_w_m_s), ``vo`` (t_s,
+        lost, quality_pct, n_inliers, p_w_m, pos_std_m, reset_counter), ``feature_map_size``,
+        ``supervisor`` (:class:`~.supervisor.SupervisorCounts`), ``counts`` (cycles, frames,
+        detections, accepted, rejected, invalid_states, perception_errors, ot_failures, view_plans,
+        view_infeasible, clock_backwards).
+        """
+        self._counts["cycles"] += 1
+        t = float(inputs.t_s)
+        status: dict = {"t_s": _f(t), "low_level": self.low_level_name}
+        if not math.isfinite(t):
+            status["mode"] = "invalid_time"
+            return CycleOutputs(self._hover_from_last(t, "non-finite cycle time"), self._status(status))
+        if inputs.vehicle is None:
+            status["mode"] = "no_state"
+            return CycleOutputs(None, self._status(status))
+        st = self._checked_state(inputs.vehicle)
+        if st is None:
+            self._counts["invalid_states"] += 1
+            status["mode"] = "invalid_state"
+            return CycleOutputs(self._hover_from_last(t, "invalid vehicle state"), self._status(status))
+        self._last_good = st
+        dt = 0.0 if self._t_prev is None else t - self._t_prev
+        if dt < 0.0:
+            self._counts["clock_backwards"] += 1
+            dt = 0.0
+        self._t_prev = t if self._t_prev is None else max(t, self._t_prev)
+        self.filter.predict(dt)
+        self.predictor.predict(dt)
+
+        R_w_c = quat_to_rot(st.q_wb) @ gimbal_rotation(st.gimbal_angles_rad, self.axes)
+        if inputs.frame is not None:
+            status["frame"] = self._process_frame(inputs.frame, st, R_w_c)
+
+        auto = NavState(st.t_s, st.pos_w_m, st.vel_w_m_s, st.q_wb)
+        nav = select_nav_state(self.cfg.runtime.state_source, t, auto, self._vo_est, self.cfg.failsafe.state_timeout_s)
+        status["nav"] = {"source": nav.source, "valid": bool(nav.valid), "p_w_m": _lst(nav.p_w_m)}
+        yaw = float(quat_to_euler(st.q_wb)[2])
+        if not nav.valid:
+            auto_ok = select_nav_state("autopilot", t, auto, None, self.cfg.failsafe.state_timeout_s).valid
+            if nav.source != "vision" or not auto_ok:  # no usable state at all: level hover thrust
+                status["mode"] = "nav_invalid"
+                sp = self.supervisor.hover(t, yaw, st.gimbal_angles_rad, reason=f"{nav.source} state not valid")
+                return CycleOutputs(sp, self._status(status))
+            nav = auto  # vision lost: hold position on the autopilot's own state (IMU / baro), no OT-MPC
+            status["nav"]["fallback"] = "autopilot_hold"
+
+        x_r = np.concatenate([nav.p_w_m, st.q_wb, nav.v_w_m_s, st.omega_b_rad_s, st.gimbal_angles_rad,
+                              st.gimbal_rates_rad_s])  # fmt: skip
+        tracked = not self.filter.lost
+        mode = "track" if tracked else ("lost" if self.filter.initialized else "search")
+        if nav.source != self.cfg.runtime.state_source:
+            mode = "nav_invalid"
+        if mode != self._mode:
+            self._on_mode_change(mode)
+        self._mode = status["mode"] = mode
+        N, dt_ll = self.low_level.N, self.low_level.dt_s
+        if mode == "track":
+            path_ot, vel_ot = self._track(t, nav, status)
+            path = resample_rows(path_ot, t, self.ot_mpc.dt_s, t, N + 1, dt_ll)
+            path_vel = resample_rows(vel_ot, t, self.ot_mpc.dt_s, t, N + 1, dt_ll)
+            obj_rows, obj_vel = self.predictor.horizon(N, dt_ll), self.predictor.velocity_w_m_s
+        else:
+            path, path_vel, obj_rows = self._search(t, nav, yaw, mode)
+            obj_vel = np.zeros(3)
+            if mode == "nav_invalid" and tracked:  # holding, the camera stays on the object
+                obj_rows, obj_vel = self.predictor.horizon(N, dt_ll), self.predictor.velocity_w_m_s
+        if self.low_level_name == "sl_mpc":
+            if mode == "track":
+                views = self._planned_views(t, R_w_c[:, 0], path, obj_rows, status)
+            else:
+                views = _unit_rows(obj_rows - path)
+            res = self.low_level.solve(t, x_r, path, views, path_vel_w_m_s=path_vel)
+        else:
+            res = self.low_level.solve(t, x_r, path, obj_rows, object_vel_w_m_s=obj_vel, path_vel_w_m_s=path_vel)
+        sp = self.supervisor.from_plan(t, res, self.low_level_name, self.low_level.dt_s, yaw, st.gimbal_angles_rad)
+        status["low_level_plan"] = _plan_status(res)
+        status["setpoint_clipped"] = bool(res.extras.get("setpoint_clipped", False)) if res.usable else None
+        return CycleOutputs(sp, self._status(status))
+
+    # ------------------------------------------------------------------ stages
+    def _checked_state(self, v: VehicleState) -> VehicleState | None:
+        try:
+            arrs = [np.asarray(a, float).reshape(-1) for a in (v.pos_w_m, v.vel_w_m_s, v.q_wb, v.omega_b_rad_s,
+                                                               v.gimbal_angles_rad, v.gimbal_rates_rad_s)]  # fmt: skip
+            t = float(v.t_s)
+        except (TypeError, ValueError, AttributeError):
+            return None
+        shapes = [a.shape[0] for a in arrs]
+        if shapes != [3, 3, 4, 3, self.n_g, self.n_g] or not math.isfinite(t):
+            return None
+        if not all(np.all(np.isfinite(a)) for a in arrs):
+            return None
+        qn = np.linalg.norm(arrs[2])
+        if not 0.5 < qn < 1.5:
+            return None
+        arrs[2] = arrs[2] / qn
+        return VehicleState(t, *arrs)
+
+    def _hover_from_last(self, t: float, reason: str) -> Setpoint | None:
+        st = self._last_good
+        if st is None:
+            return None
+        return self.supervisor.hover(t, float(quat_to_euler(st.q_wb)[2]), st.gimbal_angles_rad, reason=reason)
+
+    def _process_frame(self, frame: Frame, st: VehicleState, R_w_c: np.ndarray) -> dict:
+        """Object measurement -> estimators; VO; feature map. Returns the frame's status."""
+        self._counts["frames"] += 1
+        info: dict = {"t_s": _f(frame.t_s), "detected": False, "fused": False}
+        meas: ObjectMeasurement | None = None
+        try:
+            meas = self.perception.measure(frame, R_w_c)
+        except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
+            self._counts["perception_errors"] += 1
+            info["error"] = f"object perception: {exc}"
+        if frame.depth_mm is not None:
+            try:
+                if not self._vo_started:
+                    self.vo.reset(frame.t_s, st.pos_w_m, R_w_c)
+                    self._vo_started = True
+                vo = self.vo.step(frame, R_w_c, exclude_boxes=() if meas is None else (meas.bbox_px,))
+                self._vo_est = vo
+                if not vo.lost and len(vo.points_w_m):
+                    pts = vo.points_w_m
+                    if self.cfg.runtime.state_source != "vision":  # the map lives in the frame the planners fly in
+                        pts = st.pos_w_m + ((pts - vo.p_w_m) @ vo.R_w_c) @ R_w_c.T
+                    self.feature_map.insert(pts, frame.t_s)
+            except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
+                self._counts["perception_errors"] += 1
+                info["error"] = f"visual odometry: {exc}"
+        if meas is None:
+            return info
+        self._counts["detections"] += 1
+        info["detected"] = True
+        info["range_m"] = _f(meas.range_m)
+        vo = self._vo_est
+        use_vo = self.cfg.runtime.state_source == "vision" and vo is not None and not vo.lost and vo.t_s == frame.t_s
+        p_cam = vo.p_w_m if use_vo else st.pos_w_m
+        try:
+            ok = self.filter.update(meas.z_c_m, meas.V_c_m2, R_w_c, p_cam)
+            self.predictor.update(meas.z_c_m, meas.V_c_m2, R_w_c, p_cam)
+        except EstimatorInputError as exc:
+            self._counts["perception_errors"] += 1
+            info["error"] = f"object estimator: {exc}"
+            return info
+        self._counts["accepted" if ok else "rejected"] += 1
+        info["fused"] = bool(ok)
+        return info
+
+    def _track(self, t: float, nav: NavState, status: dict) -> tuple[np.ndarray, np.ndarray]:
+        """OT-MPC on the predicted object path: path p_b,k* (N+1, 3) and its velocity, at OT-MPC's dt."""
+        ot = self.ot_mpc
+        N, dt = ot.n, ot.dt_s
+        p_t_pred = self.predictor.horizon(N, dt)
+        x0 = np.concatenate([nav.p_w_m, nav.v_w_m_s, vech(self.filter.info_matrix)])
+        res = ot.solve(x0, p_t_pred, t)
+        status["ot_mpc"] = _plan_status(res)
+        if res.usable:
+            self._ot_failures = 0
+            path, vel = res.extras["path_w_m"], res.x_pred[:, 3:6]
+            self._path = (t, path, vel)
+            status["ot_mpc"]["distance_m"] = _f(res.extras["distance_m"][0])
+        else:
+            self._counts["ot_failures"] += 1
+            self._ot_failures += 1
+            max_fail = self.cfg.failsafe.max_consecutive_solver_failures
+            if self._path is not None and self._ot_failures <= max_fail and t - self._path[0] < N * dt:
+                t0, p0, v0 = self._path
+                path, vel = resample_rows(p0, t0, dt, t, N + 1, dt), resample_rows(v0, t0, dt, t, N + 1, dt)
+                status["ot_mpc"]["fallback"] = "shifted"
+            else:
+                path, vel = np.tile(nav.p_w_m, (N + 1, 1)), np.zeros((N + 1, 3))
+                status["ot_mpc"]["fallback"] = "hold"
+        return path, vel
+
+    def _planned_views(self, t: float, view0: np.ndarray, path: np.ndarray, obj: np.ndarray, status: dict):
+        """View sequence c_k* (N+1, 3) for k = 0..N at SL-MPC's dt (``path``, ``obj`` at that dt too):
+        planned at ``runtime.view_planner_rate_hz``, shifted by the elapsed time in between."""
+        N, dt = self.low_level.N, self.low_level.dt_s
+        if self._views is None or t - self._views[0] >= self.plan_period_s - 1e-9:
+            feats = self.feature_map.points_w_m()
+            try:
+                seq = self.view_planner.plan(view0, path[1:], feats, obj[1:])
+                self._views = (t, np.vstack([view0 / np.linalg.norm(view0), seq.views_w]))
+                self._counts["view_plans"] += 1
+                self._counts["view_infeasible"] += not seq.feasible
+                self._view_info = {"feasible": bool(seq.feasible), "samples": int(seq.samples),
+                                   "min_trace": _f(np.min(seq.traces)), "features": int(len(feats)),
+                                   "elapsed_ms": _f(seq.elapsed_s * 1e3)}  # fmt: skip
+                status["view_planned"] = True
+            except ValueError as exc:  # degenerate input: look at the object
+                self._view_info = {"error": str(exc)}
+                self._views = (t, _unit_rows(obj - path))
+        status["view_planner"] = dict(self._view_info)
+        t0, views = self._views
+        return _unit_rows(resample_rows(views, t0, dt, t, N + 1, dt))
+
+    def _on_mode_change(self, mode: str) -> None:
+        self._hold = None
+        self._views = None
+        if mode == "track":
+            self.ot_mpc.reset()
+
+    def _search(self, t: float, nav: NavState, yaw: float, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Hold where the search began; the camera looks at the last estimate (lost), then sweeps.
+
+        Returns the hold path, its (zero) velocity and the look target, (N+1, 3) each at the low level's dt.
+        """
+        oc = self.ot_mpc.cfg
+        N, dt = self.low_level.N, self.low_level.dt_s
+        if mode == "lost" and self.predictor.initialized and (self._hold is None or t - self._hold[0] <= LOST_LOOK_S):
+            self._lost_target = self.predictor.position_w_m  # constant-velocity extrapolation since the last sighting
+        if self._hold is None:
+            p = nav.p_w_m.copy()
+            p[2] = float(np.clip(p[2], oc.z_min_m, oc.z_max_m))
+            self._hold = (t, p, yaw)
+        t0, hold, az0 = self._hold
+        if mode == "lost" and self._lost_target is not None:  # the sweep starts toward the extrapolated estimate
+            az0 = math.atan2(self._lost_target[1] - hold[1], self._lost_target[0] - hold[0])
+        look = t + np.arange(N + 1) * dt - t0 - (LOST_LOOK_S if mode == "lost" else 0.0)
+        az = az0 + SEARCH_SWEEP_RAD_S * np.maximum(look, 0.0)
+        target = np.column_stack([hold[0] + self.d_mid_m * np.cos(az), hold[1] + self.d_mid_m * np.sin(az),
+                                  np.full(N + 1, SEARCH_TARGET_Z_M)])  # fmt: skip
+        if mode == "lost" and self._lost_target is not None:
+            target[look <= 0.0] = self._lost_target
+        path = np.tile(hold, (N + 1, 1))
+        return path, np.zeros_like(path), target
+
+    # ------------------------------------------------------------------ status
+    def _status(self, status: dict) -> dict:
+        f = self.filter
+        obj = {"seen": bool(f.initialized), "lost": bool(f.lost), "time_since_update_s": _f(f.time_since_update_s)}
+        if f.initialized:
+            obj["p_w_m"] = _lst(f.position_w_m)
+            obj["tr_p_m2"] = _f(np.trace(f.cov_w_m2))
+        if self.predictor.initialized:
+            obj["p_pred_w_m"] = _lst(self.predictor.position_w_m)
+            obj["v_w_m_s"] = _lst(self.predictor.velocity_w_m_s)
+        status["object"] = obj
+        vo = self._vo_est
+        status["vo"] = None if vo is None else {
+            "t_s": _f(vo.t_s), "lost": bool(vo.lost), "quality_pct": int(vo.quality_pct),
+            "n_inliers": int(vo.n_inliers),
+            "p_w_m": _lst(vo.p_w_m), "pos_std_m": _f(math.sqrt(max(np.linalg.eigvalsh(vo.cov_6[:3, :3])[-1], 0.0))),
+            "reset_counter": int(vo.reset_counter),
+        }  # fmt: skip
+        status["feature_map_size"] = len(self.feature_map)
+        status["supervisor"] = self.supervisor.counts.as_dict()
+        status["counts"] = dict(self._counts)
+        return status
+
+
+def _plan_status(res: PlanResult) -> dict:
+    return {"status": res.status.value, "solve_ms": _f(res.solve_time_s * 1e3), "iterations": int(res.iterations),
+            "message": res.message if res.status is not PlanStatus.OK else ""}  # fmt: skip

@@ -1,0 +1,222 @@
+"""``slot-companion fly``: the SITL mission. Start the bundled SITL (``python -m sitl``) as a subprocess on
+free loopback ports, fly the daemon against it over MAVLink (UDP) and the camera socket (TCP), stop both
+cleanly, and summarise the flight log and the SITL's ground-truth log.
+
+The summary is computed from ground truth only after the flight (the companion never reads it):
+mode timeline, time in OFFBOARD, altitude, vehicle-object distance and how often the object was in the
+image while in OFFBOARD, and whether the vehicle ended landed and disarmed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .daemon import Mission, MissionResult, serve
+from .flight_log import read_flight_log
+
+SITL_START_TIMEOUT_S = 20.0
+SITL_STOP_TIMEOUT_S = 10.0
+
+
+def free_port(kind: int) -> int:
+    """A currently free loopback port (``socket.SOCK_DGRAM`` or ``SOCK_STREAM``)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _sitl_pythonpath() -> str:
+    import sitl
+
+    root = str(Path(sitl.__file__).resolve().parent.parent)
+    old = os.environ.get("PYTHONPATH", "")
+    return root if not old else root + os.pathsep + old
+
+
+def start_sitl(scenario: str, companion_port: int, camera_port: int, gt_log: Path, duration_s: float,
+               seed: int | None, stderr_path: Path) -> subprocess.Popen:  # fmt: skip
+    cmd = [sys.executable, "-m", "sitl", "--scenario", scenario, "--companion-port", str(companion_port),
+           "--gcs-port", "0", "--host", "127.0.0.1", "--camera-port", str(camera_port), "--log", str(gt_log),
+           "--duration", f"{duration_s:g}"]  # fmt: skip
+    if seed is not None:
+        cmd += ["--seed", str(seed)]
+    env = dict(os.environ, PYTHONPATH=_sitl_pythonpath())
+    with open(stderr_path, "w") as err:
+        # its own session: a Ctrl-C in the terminal reaches only the companion, which lands, then stops the SITL
+        return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env, start_new_session=True)
+
+
+def stop_sitl(proc: subprocess.Popen) -> int | None:
+    """SIGINT (the SITL stops cleanly), then SIGKILL after ``SITL_STOP_TIMEOUT_S``."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(SITL_STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5.0)
+    return proc.returncode
+
+
+# ------------------------------------------------------------------------------------------ summaries
+def _in_image(cam_pos, R_w_c, obj, cam_cfg) -> bool:
+    p = np.asarray(R_w_c).T @ (np.asarray(obj) - np.asarray(cam_pos))  # paper camera frame: +x optical axis
+    if p[0] <= 0.05:
+        return False
+    u = cam_cfg.cx_px - cam_cfg.fx_px * p[1] / p[0]
+    v = cam_cfg.cy_px - cam_cfg.fy_px * p[2] / p[0]
+    return 0.0 <= u < cam_cfg.width_px and 0.0 <= v < cam_cfg.height_px
+
+
+def ground_truth_summary(path: str | Path, cam_cfg) -> dict:
+    """What the SITL's ground truth says about the flight (times in simulated seconds)."""
+    modes: list[tuple[float, str]] = []
+    t_armed = t_disarmed = None
+    off_t, dist, dist_xy, seen, alt = [], [], [], [], []
+    last = None
+    with open(path) as f:
+        for line in f:
+            try:
+                r = json.loads(line)
+            except ValueError:
+                continue
+            if "header" in r:
+                continue
+            last = r
+            if not modes or modes[-1][1] != r["mode"]:
+                modes.append((r["t_s"], r["mode"]))
+            if r["armed"] and t_armed is None:
+                t_armed = r["t_s"]
+            if not r["armed"] and t_armed is not None and t_disarmed is None:
+                t_disarmed = r["t_s"]
+            alt.append(r["pos_w_m"][2])
+            if r["mode"] == "OFFBOARD":
+                off_t.append(r["t_s"])
+                if r["object_pos_w_m"] is not None:
+                    d = np.asarray(r["object_pos_w_m"]) - np.asarray(r["pos_w_m"])
+                    dist.append(float(np.linalg.norm(d)))
+                    dist_xy.append(float(np.linalg.norm(d[:2])))
+                    seen.append(_in_image(r["cam_pos_w_m"], r["R_w_c"], r["object_pos_w_m"], cam_cfg))
+    if last is None:
+        raise ValueError(f"{path}: no ground-truth samples")
+    out = {
+        "modes": [[round(t, 2), m] for t, m in modes],
+        "t_armed_s": t_armed, "t_disarmed_s": t_disarmed,
+        "offboard_s": round(off_t[-1] - off_t[0], 2) if off_t else 0.0,
+        "max_altitude_m": round(max(alt), 3),
+        "final": {"armed": last["armed"], "landed_state": last["landed_state"], "mode": last["mode"],
+                  "altitude_m": round(last["pos_w_m"][2], 3)},
+    }  # fmt: skip
+    if dist:
+        out["offboard_distance_m"] = {"mean": round(float(np.mean(dist)), 3), "min": round(min(dist), 3),
+                                      "max": round(max(dist), 3), "mean_horizontal": round(float(np.mean(dist_xy)), 3)}
+        out["object_in_image_pct"] = round(100.0 * float(np.mean(seen)), 1)
+    return out
+
+
+def flight_log_summary(path: str | Path) -> dict:
+    """Counts from the companion's flight log: cycles, modes and setpoint sources, cycle time."""
+    _, records = read_flight_log(path)
+    sources: dict[str, int] = {}
+    modes: dict[str, int] = {}
+    cycle_ms, errors, summary = [], 0, None
+    tr_p = []
+    for r in records:
+        kind = r.get("kind")
+        if kind == "cycle":
+            cycle_ms.append(r.get("cycle_ms", math.nan))
+            if "error" in r:
+                errors += 1
+                continue
+            sp, st = r.get("setpoint"), r.get("status") or {}
+            if sp is not None:
+                sources[sp["source"]] = sources.get(sp["source"], 0) + 1
+            m = st.get("mode")
+            modes[m] = modes.get(m, 0) + 1
+            obj = st.get("object") or {}
+            if obj.get("tr_p_m2") is not None and m == "track":
+                tr_p.append(obj["tr_p_m2"])
+        elif kind == "summary":
+            summary = r
+    a = np.asarray([c for c in cycle_ms if c is not None and math.isfinite(c)])
+    out = {"cycles": len(cycle_ms), "pipeline_errors": errors, "setpoint_sources": sources, "pipeline_modes": modes,
+           "complete": summary is not None}  # fmt: skip
+    if a.size:
+        out["cycle_ms"] = {"median": round(float(np.median(a)), 2), "p99": round(float(np.percentile(a, 99)), 2),
+                           "max": round(float(a.max()), 2)}  # fmt: skip
+    if tr_p:
+        out["tracking_tr_p_m2_mean"] = float(np.mean(tr_p))
+    return out
+
+
+# ------------------------------------------------------------------------------------------ the mission
+def fly(
+    config,
+    *,
+    scenario: str = "ellipse",
+    duration_s: float = 20.0,
+    seed: int | None = None,
+    log_dir: str | None = None,
+) -> tuple[MissionResult, dict]:
+    """Fly the SITL mission; returns (result, summary). ``summary["ok"]``: mission completed, OFFBOARD held
+    for the duration and the vehicle ended landed and disarmed (by ground truth)."""
+    out_dir = Path(log_dir or config.runtime.log_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    gt_path, err_path = out_dir / f"sitl-{stamp}-{os.getpid()}.jsonl", out_dir / f"sitl-{stamp}-{os.getpid()}.stderr"
+    mav_port, cam_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    mission = Mission(duration_s=duration_s)
+    sitl_duration = duration_s + mission.takeoff_timeout_s + mission.land_timeout_s + 30.0
+    t0 = time.monotonic()
+    proc = start_sitl(scenario, mav_port, cam_port, gt_path, sitl_duration, seed, err_path)
+    try:
+        result, log_path = asyncio.run(serve(
+            config, url=f"udpin:127.0.0.1:{mav_port}", camera_url=f"sitl://127.0.0.1:{cam_port}",
+            mission=mission, log_dir=str(out_dir), seed=0 if seed is None else seed,
+        ))  # fmt: skip
+    finally:
+        sitl_rc = stop_sitl(proc)
+    summary: dict = {"result": result.status, "reason": result.reason, "wall_s": round(time.monotonic() - t0, 1),
+                     "flight_log": log_path, "ground_truth_log": str(gt_path), "sitl_exit": sitl_rc,
+                     "timings_s": result.timings, "daemon": {k: result.counters.get(k) for k in (
+                         "setpoint_rate_hz", "setpoints_sent", "setpoints_resent", "max_setpoint_gap_s",
+                         "setpoint_interval_ms", "cycles", "skipped_cycles", "missed_deadlines", "pipeline_errors",
+                         "rejected_setpoints", "frames", "cycle_ms")}}  # fmt: skip
+    try:
+        summary["flight_log_summary"] = flight_log_summary(log_path)
+        gt = ground_truth_summary(gt_path, config.camera)
+        summary["ground_truth"] = gt
+        landed = not gt["final"]["armed"] and gt["final"]["landed_state"] == 1
+        summary["ok"] = bool(result.ok and landed and gt["offboard_s"] >= 0.9 * duration_s)
+    except (OSError, ValueError, KeyError) as exc:
+        summary["summary_error"] = str(exc)
+        summary["ok"] = False
+        try:
+            summary["sitl_stderr"] = err_path.read_text()[-2000:]
+        except OSError:
+            pass
+    return result, summary
+
+
+def fly_command(config, args) -> int:
+    """``slot-companion fly``: print the summary; exit 0 when ``summary["ok"]``, 1 otherwise, 2 bad input."""
+    import logging
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if not args.duration > 0:
+        print("error: --duration must be > 0", file=sys.stderr)
+        return 2
+    _, summary = fly(config, scenario=args.scenario, duration_s=args.duration, seed=args.seed, log_dir=args.log_dir)
+    print(json.dumps(summary) if args.json else json.dumps(summary, indent=2))
+    return 0 if summary["ok"] else 1

@@ -1,0 +1,215 @@
+"""The asyncio daemon with a fake pipeline: setpoint stream timing, failsafes, flight log, systemd notify.
+
+The stream test runs against a scripted MAVLink peer; the mission tests fly the real SITL in-process
+(no scenario, no camera) on free loopback ports with a fake pipeline that commands a level hover.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from test_link import linked
+
+from sitl.runner import RunnerOptions, start_in_thread
+from slot_companion.config import load_config
+from slot_companion.geometry import euler_to_quat, quat_to_euler
+from slot_companion.mavlink.link import MavlinkLink
+from slot_companion.runtime import daemon as daemon_mod
+from slot_companion.runtime.daemon import CompanionDaemon, Mission, SystemdNotifier
+from slot_companion.runtime.flight_log import FlightLog, read_flight_log
+from slot_companion.runtime.pipeline import CycleOutputs, Setpoint
+
+
+class FakePipeline:
+    """Level hover at the current heading; optionally blocks, emits NaN setpoints, or raises when told."""
+
+    def __init__(self, cfg, block_s: float = 0.0, nan_every: int | None = None) -> None:
+        self.cfg, self.block_s, self.nan_every = cfg, block_s, nan_every
+        self.fail = threading.Event()
+        self.steps = 0
+
+    def reset(self) -> None:
+        self.steps = 0
+
+    def step(self, inputs):
+        self.steps += 1
+        if self.block_s:
+            time.sleep(self.block_s)
+        if self.fail.is_set():
+            raise RuntimeError("solver exploded")
+        v = inputs.vehicle
+        yaw = 0.0 if v is None else float(quat_to_euler(v.q_wb)[2])
+        thrust = self.cfg.vehicle.hover_thrust
+        if self.nan_every and self.steps % self.nan_every == 0:
+            thrust = math.nan
+        n_g = self.cfg.gimbal.n_g
+        sp = Setpoint(inputs.t_s, euler_to_quat(0.0, 0.0, yaw), np.zeros(3), thrust, np.full(n_g, 0.3),
+                      np.zeros(n_g), "sl_mpc")  # fmt: skip
+        return CycleOutputs(sp, {"mode": "track", "supervisor": {"consecutive_failures": 0}})
+
+
+@pytest.mark.asyncio
+async def test_setpoint_stream_keeps_rate_while_pipeline_blocks():
+    cfg = load_config([])
+    pipeline = FakePipeline(cfg, block_s=0.05, nan_every=3)
+    async with linked() as (link, peer):
+        d = CompanionDaemon(cfg, pipeline, link)
+        control = asyncio.create_task(d._control_task())
+        stream = asyncio.create_task(d._setpoint_task())
+        for _ in range(200):
+            if d._encoded is not None:
+                break
+            await asyncio.sleep(0.01)
+        d.streaming = True
+        await asyncio.sleep(0.3)
+        n0, t0 = len(peer.of_type("SET_ATTITUDE_TARGET")), time.monotonic()
+        await asyncio.sleep(1.5)
+        n1, t1 = len(peer.of_type("SET_ATTITUDE_TARGET")), time.monotonic()
+        control.cancel()
+        stream.cancel()
+    rate = (n1 - n0) / (t1 - t0)
+    assert 80.0 <= rate <= 110.0, rate  # mavlink.setpoint_rate_hz = 100 with 50 ms solves
+    c = d.counters
+    assert pipeline.steps < 45  # at most 20 solves per second ran ...
+    assert c.skipped_cycles > 100 and c.missed_deadlines >= c.cycles - 1  # ... and every one was late
+    assert c.setpoints_resent > 0.7 * c.setpoints_sent
+    assert c.rejected_setpoints > 0  # the NaN-thrust setpoints were refused ...
+    sent = peer.of_type("SET_ATTITUDE_TARGET")
+    assert all(math.isfinite(m.thrust) and m.type_mask == 7 for m in sent)  # ... and never sent
+    gimbal = peer.of_type("GIMBAL_MANAGER_SET_PITCHYAW")
+    assert gimbal and gimbal[-1].pitch == pytest.approx(-0.3)  # pitch = -tilt
+    gaps_ms = np.asarray(c.gap_ms)  # the machine may be loaded: no bound on the single worst gap
+    assert gaps_ms.size > 100 and 8.0 < np.median(gaps_ms) < 12.0 and np.percentile(gaps_ms, 90) < 25.0
+
+
+# ------------------------------------------------------------------------------------------ missions
+def _notify_socket(tmp_path):
+    path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.setblocking(False)
+    return sock, {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "400000", "WATCHDOG_PID": str(os.getpid())}
+
+
+def _drain(sock) -> list[str]:
+    out = []
+    while True:
+        try:
+            out.append(sock.recv(4096).decode())
+        except BlockingIOError:
+            return out
+
+
+async def _fly_with_fault(tmp_path, fault: str):
+    cfg = load_config([], ["runtime.flight_altitude_m=1.0", "failsafe.heartbeat_timeout_s=1.0"])
+    link = await MavlinkLink("udpin:127.0.0.1:0").start()
+    runner, thread, stop = start_in_thread(RunnerOptions(
+        scenario=None, endpoints=(f"udpout:127.0.0.1:{link.local_address[1]}",), camera=False))  # fmt: skip
+    runner.vehicle.autopilot.params["COM_DISARM_LAND"] = 0.5
+    sock, env = _notify_socket(tmp_path)
+    notifier = SystemdNotifier(env)
+    pipeline = FakePipeline(cfg)
+    flight_log = FlightLog(tmp_path, cfg)
+    d = CompanionDaemon(cfg, pipeline, link, flight_log=flight_log, mission=Mission(duration_s=20.0),
+                        notifier=notifier)  # fmt: skip
+    try:
+        task = asyncio.create_task(d.run())
+        t0 = time.monotonic()
+        messages = []
+        while d.phase != "offboard" and not task.done():
+            assert time.monotonic() - t0 < 20.0, f"stuck in {d.phase}"
+            messages += _drain(sock)
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.3)
+        if fault == "pipeline_crash":
+            pipeline.fail.set()
+        elif fault == "state_stale":  # the autopilot stops sending its position
+            for ep in runner.mavlink.endpoints:
+                ep.interval_s[31] = 0.0  # LOCAL_POSITION_NED
+        elif fault == "heartbeat_lost":
+            stop.set()
+        elif fault == "stop":
+            d.request_stop("signal SIGTERM")
+        result = await asyncio.wait_for(task, 30.0)
+    finally:
+        stop.set()
+        thread.join(5.0)
+        await link.close()
+        flight_log.close()
+        messages += _drain(sock)
+        sock.close()
+        notifier.close()
+        runner.close()
+    return d, result, runner, flight_log.path, messages
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+@pytest.mark.parametrize(
+    "fault, status, reason",
+    [
+        ("pipeline_crash", "failsafe", "pipeline errors in a row"),
+        ("state_stale", "failsafe", "vehicle state stale"),
+        ("heartbeat_lost", "failsafe", ""),  # seen first as stale state (0.5 s) or a lost heartbeat (1 s)
+        ("stop", "stopped", "SIGTERM"),
+    ],
+)
+async def test_mission_failsafes(tmp_path, monkeypatch, fault, status, reason):
+    monkeypatch.setattr(daemon_mod, "FAILSAFE_HOLD_S", 0.5)
+    d, result, runner, log_path, notes = await _fly_with_fault(tmp_path, fault)
+    assert result.status == status and reason in result.reason, (result.status, result.reason)
+    for event in ("autopilot", "gimbal_control", "armed", "takeoff_complete", "phase_offboard"):
+        assert event in result.timings
+    ap = runner.vehicle.autopilot
+    if fault != "heartbeat_lost":  # the companion landed and disarmed the vehicle (hold first on a failsafe)
+        assert "disarmed" in result.timings and not ap.armed and ap.landed, result.timings
+        if status == "failsafe":
+            assert result.timings["hold"] < result.timings["phase_landing"]
+        assert ap.failsafe_count == 0  # PX4's own offboard-loss failsafe never had to act
+    else:  # the autopilot is gone: nothing to command
+        assert "disarmed" not in result.timings and "land_failed" in result.timings
+    # the flight log is complete (header, cycles, events, summary) even after a crash inside the pipeline
+    header, records = read_flight_log(log_path)
+    records = list(records)
+    assert header["config"]["runtime"]["flight_altitude_m"] == 1.0 and header["versions"]["numpy"]
+    cycles = [r for r in records if r["kind"] == "cycle"]
+    assert len(cycles) > 50 and all("setpoint" in r or "error" in r for r in cycles)
+    if fault == "pipeline_crash":
+        errors = [r for r in cycles if "error" in r]
+        assert len(errors) >= 10 and "solver exploded" in errors[0]["traceback"]
+    assert any(r["kind"] == "event" and r["event"] == "phase_offboard" for r in records)
+    assert records[-1]["kind"] == "summary" and records[-1]["status"] == status
+    # systemd: ready, watchdog pings while the loop ran, status text
+    assert "READY=1" in notes and "WATCHDOG=1" in notes and "STATUS=offboard" in notes
+
+
+@pytest.mark.asyncio
+async def test_no_autopilot_is_an_error_not_a_crash(tmp_path):
+    cfg = load_config([], ["mavlink.connect_timeout_s=0.3"])
+    link = await MavlinkLink("udpin:127.0.0.1:0").start()
+    try:
+        with FlightLog(tmp_path, cfg) as fl:
+            result = await CompanionDaemon(cfg, FakePipeline(cfg), link, flight_log=fl).run()
+    finally:
+        await link.close()
+    assert result.status == "error" and "no autopilot heartbeat" in result.reason
+    _, records = read_flight_log(fl.path)
+    last = list(records)[-1]
+    assert last["kind"] == "summary" and last["status"] == "error"
+
+
+def test_run_and_fly_commands_reject_bad_input(capsys):
+    from slot_companion.cli import main
+
+    assert main(["run", "--url", "serial:/dev/ttyS0:921600"]) == 2
+    assert "unsupported MAVLink URL" in capsys.readouterr().err
+    assert main(["run", "--set", "mavlink.signing_key_hex=abc"]) == 2
+    assert "64 hex digits" in capsys.readouterr().err
+    assert main(["fly", "--duration", "0"]) == 2

@@ -1,0 +1,33 @@
+"""End to end over loopback: the daemon with the real pipeline flies the real SITL (a subprocess on free ports).
+
+Arms, takes off, enters OFFBOARD, tracks the ellipse scenario's object for 10 s, lands and disarms; judged by
+the SITL's ground-truth log, which the companion never reads.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from slot_companion.config import load_config
+from slot_companion.runtime.sitl_mission import fly
+
+
+@pytest.mark.slow
+def test_daemon_flies_the_sitl_mission(tmp_path):
+    cfg = load_config([])
+    result, s = fly(cfg, scenario="ellipse", duration_s=10.0, seed=0, log_dir=str(tmp_path))
+    assert result.status == "completed", (result.status, result.reason, s.get("sitl_stderr"))
+    gt = s["ground_truth"]
+    modes = [m for _, m in gt["modes"]]
+    assert modes[:4] == ["POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "OFFBOARD"] and "AUTO.LAND" in modes
+    assert gt["t_armed_s"] is not None and gt["t_disarmed_s"] > gt["t_armed_s"]
+    assert gt["offboard_s"] >= 9.5
+    assert gt["final"]["armed"] is False and gt["final"]["landed_state"] == 1
+    assert 1.2 < gt["offboard_distance_m"]["mean"] < 2.2  # OT-MPC's band is 1.5-1.8 m
+    assert gt["object_in_image_pct"] > 60.0
+    assert gt["max_altitude_m"] < 2.2
+    fl = s["flight_log_summary"]
+    assert fl["complete"] and fl["pipeline_errors"] == 0 and fl["pipeline_modes"].get("track", 0) > 0.5 * fl["cycles"]
+    d = s["daemon"]
+    assert d["rejected_setpoints"] == 0 and d["setpoint_rate_hz"] > 80.0
+    assert s["ok"] and s["sitl_exit"] == 0

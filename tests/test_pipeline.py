@@ -1,0 +1,220 @@
+"""The control cycle (runtime.pipeline) and the supervisor: no state, hold, fallbacks, bounds, bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from slot_companion.config import load_config
+from slot_companion.geometry import euler_to_quat, gimbal_rotation, quat_to_euler, quat_to_rot
+from slot_companion.perception.frames import Frame, Intrinsics
+from slot_companion.planning.result import PlanResult, PlanStatus
+from slot_companion.runtime.pipeline import CycleInputs, Pipeline, VehicleState
+from slot_companion.runtime.supervisor import Setpoint, Supervisor
+
+CFG = load_config()
+DT = 1.0 / CFG.runtime.control_rate_hz
+
+
+@pytest.fixture(scope="module")
+def pipe():
+    p = Pipeline(CFG, planner_clock=lambda: 0.0)
+    yield p
+    p.reset()
+
+
+def _state(t=0.0, pos=(0.0, 0.0, 1.5), yaw=0.0, tilt=0.0, **kw):
+    return VehicleState(t, np.array(pos, float), np.array(kw.get("vel", (0.0, 0.0, 0.0)), float),
+                        euler_to_quat(0.0, 0.0, yaw), np.zeros(3), np.array([tilt]), np.zeros(1))  # fmt: skip
+
+
+def _check_bounds(sp: Setpoint, cfg=CFG):
+    assert sp.source in ("sl_mpc", "pampc", "fallback_shifted", "fallback_hover")
+    for a in (sp.q_wb, sp.body_rates_b_rad_s, sp.gimbal_angles_rad, sp.gimbal_rates_rad_s):
+        assert np.all(np.isfinite(a))
+    assert np.isfinite(sp.thrust_norm) and 0.0 <= sp.thrust_norm <= 1.0
+    assert np.isclose(np.linalg.norm(sp.q_wb), 1.0)
+    tilt = np.arccos(np.clip(quat_to_rot(sp.q_wb)[2, 2], -1.0, 1.0))
+    assert tilt <= cfg.failsafe.max_tilt_rad + 1e-9
+    assert np.all(np.abs(sp.body_rates_b_rad_s) <= np.array(cfg.sl_mpc.body_rate_max_rad_s) + 1e-12)
+    j = cfg.gimbal.joints
+    assert sp.gimbal_angles_rad.shape == (cfg.gimbal.n_g,)
+    assert np.all(sp.gimbal_angles_rad >= [x.min_rad for x in j])
+    assert np.all(sp.gimbal_angles_rad <= [x.max_rad for x in j])
+    assert np.all(np.abs(sp.gimbal_rates_rad_s) <= [x.rate_max_rad_s for x in j])
+
+
+def test_no_state_gives_no_setpoint(pipe):
+    pipe.reset()
+    out = pipe.step(CycleInputs(0.0, None, None))
+    assert out.setpoint is None and out.status["mode"] == "no_state"
+    assert out.status["object"]["seen"] is False
+
+
+def test_state_without_frames_holds_position_and_searches(pipe):
+    pipe.reset()
+    for k in range(30):
+        out = pipe.step(CycleInputs(k * DT, _state(k * DT), None))
+        sp = out.setpoint
+        _check_bounds(sp)
+        assert sp.source == "sl_mpc" and out.status["mode"] == "search"
+        assert out.status["low_level_plan"]["status"] == "ok"
+    # a hold: nearly level, about hover thrust; the camera tilts down to look for the object on the ground
+    assert np.arccos(quat_to_rot(sp.q_wb)[2, 2]) < 0.15
+    assert abs(sp.thrust_norm - CFG.vehicle.hover_thrust) < 0.1
+    assert sp.gimbal_angles_rad[0] > 0.0 and sp.gimbal_rates_rad_s[0] > 0.0
+    assert out.status["supervisor"]["fallback_hover"] == 0
+
+
+def _failed_like(res: PlanResult, nan: bool) -> PlanResult:
+    if nan:  # "usable" but with a NaN setpoint: must not pass
+        extras = dict(res.extras, q_wb_sp=np.full(4, np.nan))
+        return dataclasses.replace(res, extras=extras)
+    return PlanResult(PlanStatus.FAILED, res.u0, res.x_pred, res.u_pred, 0.0, 0, "injected failure")
+
+
+@pytest.mark.parametrize("nan", [False, True], ids=["FAILED", "NaN setpoint"])
+def test_solver_failure_falls_back_to_shifted_plan_then_hover(pipe, monkeypatch, nan):
+    pipe.reset()
+    for k in range(5):  # a few good cycles: there is a plan to shift
+        pipe.step(CycleInputs(k * DT, _state(k * DT), None))
+    real = pipe.low_level.solve
+    monkeypatch.setattr(pipe.low_level, "solve", lambda *a, **kw: _failed_like(real(*a, **kw), nan))
+    max_fail = CFG.failsafe.max_consecutive_solver_failures
+    sources = []
+    for k in range(5, 5 + max_fail + 3):
+        out = pipe.step(CycleInputs(k * DT, _state(k * DT), None))
+        _check_bounds(out.setpoint)
+        sources.append(out.setpoint.source)
+    assert sources[:max_fail] == ["fallback_shifted"] * max_fail
+    assert sources[max_fail:] == ["fallback_hover"] * 3
+    sup = out.status["supervisor"]
+    assert sup["fallback_shifted"] == max_fail and sup["fallback_hover"] == 3
+    assert sup["consecutive_failures"] == max_fail + 3 and sup["last_reason"]
+    # the hover fallback: level, hover thrust, heading kept
+    sp = out.setpoint
+    assert np.isclose(quat_to_rot(sp.q_wb)[2, 2], 1.0) and sp.thrust_norm == CFG.vehicle.hover_thrust
+    monkeypatch.setattr(pipe.low_level, "solve", real)
+    t = (5 + max_fail + 3) * DT
+    out = pipe.step(CycleInputs(t, _state(t), None))
+    assert out.setpoint.source == "sl_mpc" and out.status["supervisor"]["consecutive_failures"] == 0
+
+
+def _frame_of_object(t_s: float, pos, tilt: float, yaw: float = 0.0) -> Frame:
+    from sitl.scenario import load_scenario
+
+    cam = load_scenario("station").make_camera(np.random.default_rng(0))
+    R_w_c = quat_to_rot(euler_to_quat(0.0, 0.0, yaw)) @ gimbal_rotation([tilt], ["tilt"])
+    rgb, depth = cam.render(np.asarray(pos, float), R_w_c, t_s)
+    return Frame(t_s, Intrinsics.from_config(CFG.camera), rgb, depth)
+
+
+def test_a_frame_with_the_object_starts_tracking_and_ot_mpc_failure_shifts_the_path(pipe, monkeypatch):
+    pipe.reset()
+    pos, tilt = (-1.6, 0.0, 1.5), float(np.arctan2(1.4, 1.6))  # station: object at the origin, centre 0.1 m up
+    out = pipe.step(CycleInputs(0.0, _state(0.0, pos, tilt=tilt), _frame_of_object(0.0, pos, tilt)))
+    fr = out.status["frame"]
+    assert fr["detected"] and fr["fused"] and out.status["mode"] == "track"
+    obj = out.status["object"]
+    assert np.linalg.norm(np.array(obj["p_w_m"]) - [0.0, 0.0, 0.1]) < 0.05
+    assert obj["tr_p_m2"] < 3.0 * CFG.object_estimator.initial_var_m2
+    assert out.status["ot_mpc"]["status"] == "ok" and out.status["view_planner"]["feasible"] in (True, False)
+    assert out.status["vo"] is not None and out.status["frame"]["t_s"] == 0.0
+    _check_bounds(out.setpoint)
+    # OT-MPC fails: the previous path shifted, then a position hold; the low level keeps flying
+    real = pipe.ot_mpc.solve
+    monkeypatch.setattr(pipe.ot_mpc, "solve",
+                        lambda *a, **kw: dataclasses.replace(real(*a, **kw), status=PlanStatus.FAILED))  # fmt: skip
+    fallbacks = []
+    for k in range(1, CFG.failsafe.max_consecutive_solver_failures + 3):
+        out = pipe.step(CycleInputs(k * DT, _state(k * DT, pos, tilt=tilt), None))
+        fallbacks.append(out.status["ot_mpc"]["fallback"])
+        _check_bounds(out.setpoint)
+        assert out.setpoint.source == "sl_mpc"
+    n = CFG.failsafe.max_consecutive_solver_failures
+    assert fallbacks[:n] == ["shifted"] * n and fallbacks[n:] == ["hold"] * 2
+    assert out.status["counts"]["ot_failures"] == n + 2
+
+
+def test_frame_without_depth_and_corrupt_values_are_handled(pipe):
+    pipe.reset()
+    f = _frame_of_object(0.0, (-1.6, 0.0, 1.5), 0.7)
+    out = pipe.step(CycleInputs(0.0, _state(), Frame(0.0, f.intrinsics, f.rgb, None)))
+    assert out.status["frame"]["detected"] is False and out.status["vo"] is None
+    _check_bounds(out.setpoint)
+    out = pipe.step(CycleInputs(float("nan"), _state(), None))  # a NaN clock: hover at the last heading
+    assert out.status["mode"] == "invalid_time" and out.setpoint.source == "fallback_hover"
+    out = pipe.step(CycleInputs(0.0, _state(), None))  # time going backwards is counted, not fatal
+    out = pipe.step(CycleInputs(-1.0, _state(), None))
+    assert out.status["counts"]["clock_backwards"] == 1
+    _check_bounds(out.setpoint)
+
+
+finite = st.floats(-50, 50, allow_nan=False)
+weird = st.one_of(finite, st.just(float("nan")), st.just(float("inf")), st.floats(-1e6, 1e6))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    pos=st.tuples(weird, weird, st.one_of(st.floats(0.2, 5.0), weird)),
+    vel=st.tuples(weird, weird, weird),
+    q=st.tuples(weird, weird, weird, weird),
+    omega=st.tuples(weird, weird, weird),
+    gimbal=st.tuples(weird, weird),
+)
+def test_setpoints_always_finite_and_in_bounds_for_weird_states(pipe, pos, vel, q, omega, gimbal):
+    t = pipe._t_prev + DT if pipe._t_prev is not None else 0.0
+    state = VehicleState(t, np.array(pos), np.array(vel), np.array(q), np.array(omega), np.array(gimbal[:1]),
+                         np.array(gimbal[1:]))  # fmt: skip
+    out = pipe.step(CycleInputs(t, state, None))
+    good = all(np.all(np.isfinite(a)) for a in (pos, vel, q, omega, gimbal)) and 0.5 < np.linalg.norm(q) < 1.5
+    if not good:
+        assert out.status["mode"] == "invalid_state"
+    if out.setpoint is None:
+        assert pipe._last_good is None  # only before the first good state
+    else:
+        _check_bounds(out.setpoint)
+
+
+def test_supervisor_sanitizes_every_field():
+    sup = Supervisor(CFG)
+    j = CFG.gimbal.joints[0]
+    big_tilt = euler_to_quat(1.2, -0.3, 0.7)
+    sp = sup.sanitize(Setpoint(0.0, 3.0 * big_tilt, np.array([9.0, -9.0, 9.0]), 1.7, np.array([j.max_rad + 1]),
+                               np.array([-50.0]), "sl_mpc"))  # fmt: skip
+    _check_bounds(sp)
+    assert sup.counts.tilt_clipped == 1 and np.isclose(quat_to_euler(sp.q_wb)[2], quat_to_euler(big_tilt)[2], atol=0.3)
+    assert sp.thrust_norm == 1.0 and sp.gimbal_angles_rad[0] == j.max_rad
+    assert sp.gimbal_rates_rad_s[0] == -j.rate_max_rad_s
+    upside_down = sup.sanitize(Setpoint(0.0, np.array([0.0, 1.0, 0.0, 0.0]), np.zeros(3), 0.5, np.zeros(1),
+                                        np.zeros(1), "sl_mpc"), 0.4)  # fmt: skip
+    _check_bounds(upside_down)
+    for bad in (Setpoint(0.0, np.full(4, np.nan), np.zeros(3), 0.5, np.zeros(1), np.zeros(1), "sl_mpc"),
+                Setpoint(0.0, np.array([1.0, 0, 0, 0]), np.zeros(3), float("nan"), np.zeros(1), np.zeros(1), "pampc"),
+                Setpoint(0.0, np.array([1.0, 0, 0, 0]), np.zeros(2), 0.5, np.zeros(1), np.zeros(1), "pampc"),
+                Setpoint(0.0, np.zeros(4), np.zeros(3), 0.5, np.zeros(1), np.zeros(1), "pampc")):  # fmt: skip
+        sp = sup.sanitize(bad, yaw_rad=0.5, gimbal_rad=np.array([0.3]))
+        _check_bounds(sp)
+        assert sp.source == "fallback_hover" and np.isclose(quat_to_euler(sp.q_wb)[2], 0.5)
+        assert sp.gimbal_angles_rad[0] == 0.3
+    assert sup.counts.rejected == 4
+    # a failed plan with no previous plan goes straight to hover
+    fail = PlanResult(PlanStatus.FAILED, np.zeros(5), np.zeros((11, 15)), np.zeros((10, 5)), 0.0, 0, "x")
+    assert sup.from_plan(0.0, fail, "sl_mpc", 0.1, 0.0, np.zeros(1)).source == "fallback_hover"
+
+
+def test_vision_state_lost_holds_on_the_autopilot_state_and_hovers_without_any():
+    cfg = load_config([], ["runtime.state_source=vision"])
+    p = Pipeline(cfg, planner_clock=lambda: 0.0)
+    out = p.step(CycleInputs(0.0, _state(0.0), None))  # no VO estimate yet: vision invalid, autopilot fresh
+    assert out.status["mode"] == "nav_invalid" and out.status["nav"]["fallback"] == "autopilot_hold"
+    assert out.setpoint.source == "sl_mpc" and "ot_mpc" not in out.status
+    _check_bounds(out.setpoint, cfg)
+    stale = cfg.failsafe.state_timeout_s + 0.1  # the autopilot's state is old too: nothing to fly on
+    out = p.step(CycleInputs(stale, _state(0.0), None))
+    assert out.status["mode"] == "nav_invalid" and out.setpoint.source == "fallback_hover"
+    _check_bounds(out.setpoint, cfg)
