@@ -213,3 +213,38 @@ def test_run_and_fly_commands_reject_bad_input(capsys):
     assert main(["run", "--set", "mavlink.signing_key_hex=abc"]) == 2
     assert "64 hex digits" in capsys.readouterr().err
     assert main(["fly", "--duration", "0"]) == 2
+
+
+def test_vision_state_source_forwards_each_new_vo_estimate_once():
+    """state_source: vision -> ODOMETRY + VISION_POSITION_ESTIMATE per new, finite VO estimate; none when lost."""
+    from types import SimpleNamespace
+
+    from slot_companion.estimation.visual_odometry import VoEstimate
+    from slot_companion.runtime.pipeline import CycleInputs, VehicleState
+
+    cfg = load_config([], ["runtime.state_source=vision"])
+    pipeline = SimpleNamespace(vo_estimate=None)
+    d = CompanionDaemon(cfg, pipeline, SimpleNamespace())
+    n_g = cfg.gimbal.n_g
+    state = VehicleState(1.0, np.array([1.0, 2.0, 1.5]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3),
+                         np.full(n_g, 0.3), np.zeros(n_g))  # fmt: skip
+    inputs = CycleInputs(1.0, state, None)
+
+    def vo(t_s, lost=False, p=(1.0, 2.0, 1.5)):
+        return VoEstimate(t_s, np.array(p), np.eye(3), np.zeros(3), np.eye(6) * 1e-4, np.eye(3) * 1e-3, 80, 100,
+                          lost, 0, 0, 90, np.zeros((0, 3)))  # fmt: skip
+
+    assert d._vision_messages(inputs) == ()  # no estimate yet
+    pipeline.vo_estimate = vo(0.9)
+    msgs = d._vision_messages(inputs)
+    assert [m.get_type() for m in msgs] == ["ODOMETRY", "VISION_POSITION_ESTIMATE"]
+    assert msgs[0].time_usec == 900_000
+    np.testing.assert_allclose([msgs[0].x, msgs[0].y, msgs[0].z], [2.0, 1.0, -1.5])  # ENU -> NED
+    assert d._vision_messages(inputs) == ()  # the same estimate is sent once
+    pipeline.vo_estimate = vo(0.95, lost=True)
+    assert d._vision_messages(inputs) == ()  # a held pose is never fed to the EKF as vision
+    pipeline.vo_estimate = vo(1.0, p=(np.nan, 0.0, 1.0))
+    assert d._vision_messages(inputs) == () and d.counters.vision_rejected == 1
+    autopilot_cfg = load_config([])
+    assert CompanionDaemon(autopilot_cfg, SimpleNamespace(vo_estimate=vo(1.1)), SimpleNamespace())._vision_messages(
+        inputs) == ()  # state_source: autopilot forwards nothing

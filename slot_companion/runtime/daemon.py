@@ -54,6 +54,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from ..mavlink import convert
 from ..mavlink.link import LinkError, MavlinkLink
+from ..mavlink.vision_messages import vo_messages
 from ..perception.frames import Frame, FrameCorrupt, FrameSourceClosed, FrameStalled
 from .flight_log import FlightLog, jsonable
 from .pipeline import CycleInputs, CycleOutputs, VehicleState
@@ -212,6 +213,8 @@ class Counters:
     frame_stalls: int = 0
     frame_errors: int = 0
     control_slips: int = 0  # control ticks more than a period late (loop starved)
+    vision_sent: int = 0  # ODOMETRY / VISION_POSITION_ESTIMATE messages (state_source: vision)
+    vision_rejected: int = 0  # VO estimates not forwarded because they were not finite
     max_setpoint_gap_s: float = 0.0
     solve_ms: list = field(default_factory=list, repr=False)
     gap_ms: list = field(default_factory=list, repr=False)  # intervals between setpoint sends while streaming
@@ -274,6 +277,7 @@ class CompanionDaemon:
         self._nav_invalid_since: float | None = None
         self._home_w_m: np.ndarray | None = None
         self._cycle_index = 0
+        self._vo_sent_t: float | None = None  # t_s of the last VO estimate sent to the autopilot
 
     # ------------------------------------------------------------------ helpers
     def now(self) -> float:
@@ -389,6 +393,7 @@ class CompanionDaemon:
         except Exception as exc:  # a pipeline bug must not take the service down
             error = "".join(traceback.format_exception_only(type(exc), exc)).strip()
             tb = traceback.format_exc()
+        vision = self._vision_messages(inputs) if out is not None else ()
         cycle_s = time.perf_counter() - t0
         if self.flight_log is not None:
             rec = {"i": index, "t_s": inputs.t_s - self.t0, "cycle_ms": cycle_s * 1e3,
@@ -403,13 +408,29 @@ class CompanionDaemon:
                 self.flight_log.cycle(rec)
             except (TypeError, ValueError) as exc:  # an unserialisable status must not lose the cycle
                 self.flight_log.cycle({"i": index, "t_s": rec["t_s"], "log_error": str(exc)})
-        return index, out, error, cycle_s
+        return index, out, error, cycle_s, vision
+
+    def _vision_messages(self, inputs: CycleInputs) -> tuple:
+        """With ``runtime.state_source: vision``: ODOMETRY + VISION_POSITION_ESTIMATE of a VO estimate
+        not forwarded before, as PX4's external-vision input expects (nothing while VO is lost).
+        Stamped with our clock in us; PX4 maps it to its own through TIMESYNC."""
+        if self.cfg.runtime.state_source != "vision" or inputs.vehicle is None:
+            return ()
+        vo = getattr(self.pipeline, "vo_estimate", None)
+        if vo is None or vo.t_s == self._vo_sent_t:
+            return ()
+        self._vo_sent_t = vo.t_s
+        try:
+            return vo_messages(vo, int(vo.t_s * 1e6), inputs.vehicle.gimbal_angles_rad, self.cfg.gimbal.axes)
+        except ValueError:  # a non-finite estimate is never fed to the EKF
+            self.counters.vision_rejected += 1
+            return ()
 
     def _on_cycle_done(self, fut: asyncio.Future) -> None:
         if fut.cancelled():
             return
         try:
-            index, out, error, cycle_s = fut.result()
+            index, out, error, cycle_s, vision = fut.result()
         except Exception as exc:  # e.g. the log's disk is full
             self.counters.pipeline_errors += 1
             self._consecutive_errors += 1
@@ -430,6 +451,9 @@ class CompanionDaemon:
             return
         self._consecutive_errors = 0
         self._last_status = out.status or {}
+        for msg in vision:  # sent from the event loop's thread, like every other message
+            self.link.send(msg)
+            c.vision_sent += 1
         sp = out.setpoint
         if sp is None:
             return

@@ -144,6 +144,12 @@ class Pipeline:
         self.plan_period_s = 1.0 / config.runtime.view_planner_rate_hz
         self.reset()
 
+    @property
+    def vo_estimate(self) -> VoEstimate | None:
+        """The latest VO estimate (camera pose, on the caller's clock), for the shell to forward to
+        the autopilot as external vision; None before the first frame."""
+        return self._vo_est
+
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> None:
         """Forget everything learnt in flight (estimates, map, VO, warm starts, fallbacks)."""
