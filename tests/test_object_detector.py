@@ -168,3 +168,17 @@ def test_aruco_search_window_follows_the_tag():
         assert m is not None
         assert np.linalg.norm(m.z_c_m - R.T @ (p_t - p_c)) < 0.01
         assert perc.detector._last_box is not None
+
+
+def test_colour_blob_split_across_far_apart_depths_gives_no_measurement():
+    """A blob whose depths form two clusters metres apart (no point near their median) is rejected, not a crash."""
+    from slot_companion.perception.object_detector import ColourObjectDetector, Detection
+
+    intr = Intrinsics(50.0, 50.0, 31.5, 23.5, 64, 48)
+    depth = np.zeros((48, 64), np.uint16)
+    depth[10:30, 10:20] = 1000  # half the blob at 1 m
+    depth[10:30, 20:30] = 5000  # the other half at 5 m
+    det = Detection((10, 10, 30, 30), np.ones((20, 20), bool), np.array([19.5, 19.5]))
+    up_cv = np.array([0.0, -1.0, 0.0])  # camera level: world up is OpenCV -y
+    colour = ColourObjectDetector((170, 150, 80), (10, 255, 255), radius_m=0.2)
+    assert colour.top_centre_cv(det, depth, intr, up_cv, (0.25, 9.0)) is None

@@ -137,3 +137,20 @@ def test_predictor_tracks_a_constant_velocity_object():
     assert errs[:, 0].mean() < 0.06 and errs[:, -1].mean() < 0.18  # now and 1 s ahead (m)
     # the velocity model beats holding the current position 1 s ahead (error |v| * 1 s = 0.22 m)
     assert errs[:, -1].mean() < 0.75 * np.linalg.norm(v_t) * 1.0
+
+
+def test_second_measurement_at_the_same_instant_adds_no_information_and_no_nan():
+    """With correlated frames, a measurement 0 s after the last fused one carries w = 0: state unchanged, finite."""
+    cfg = load_config().object_estimator
+    assert cfg.noise_correlation_s > 0.0
+    p_c = np.array([-1.0, 0.0, 1.5])
+    R = look_at_w_c(p_c, np.zeros(3))
+    z, V = R.T @ -p_c, np.eye(3) * 0.01
+    for est in (ObjectInformationFilter(cfg), ConstantVelocityPredictor(cfg)):
+        assert est.update(z, V, R, p_c)
+        est.predict(0.1)
+        assert est.update(z + 0.01, V, R, p_c)
+        before = est.position_w_m
+        assert est.update(z + 0.02, V, R, p_c)  # no predict in between: dt = 0
+        np.testing.assert_array_equal(est.position_w_m, before)
+        assert np.all(np.isfinite(est.position_w_m))

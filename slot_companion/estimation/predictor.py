@@ -74,7 +74,10 @@ class ConstantVelocityPredictor(ClockedEstimator):
         y = p_meas - self._x[:3]
         if float(y @ np.linalg.solve(self._P[:3, :3] + V_w, y)) > self.gate_chi2:
             return False
-        V_w = V_w / information_weight(self.time_since_update_s, self.noise_correlation_s)  # correlated frames
+        w = information_weight(self.time_since_update_s, self.noise_correlation_s)  # correlated frames
+        if w <= 0.0:  # no time since the last fused frame: no new information (as S += 0 M in the filter)
+            return True
+        V_w = V_w / w
         S = self._P[:3, :3] + V_w
         K = np.linalg.solve(S, self._P[:3, :]).T  # P H^T S^-1 with H = [I 0]
         self._x = self._x + K @ y

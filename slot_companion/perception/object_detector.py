@@ -203,7 +203,10 @@ class ColourObjectDetector(ObjectDetector):
         Pb = k.back_project_cv(np.stack([ub, vb], 1), db)
         seed = np.median(Pb, axis=0)
         hb = Pb @ up_cv
-        top_h = np.percentile(hb[np.linalg.norm(Pb - seed, axis=1) < 2.0 * self.radius_m], 98)
+        near = np.linalg.norm(Pb - seed, axis=1) < 2.0 * self.radius_m
+        if not near.any():  # the blob's depths lie in far-apart clusters: no single object
+            return None
+        top_h = np.percentile(hb[near], 98)
         # search the bounding sphere's image around the blob (every 2nd pixel when it is large)
         u0, v0, u1, v1 = _union(det.bbox_px, _sphere_box(seed, 2.0 * self.radius_m, k))
         step = 1 if (u1 - u0) * (v1 - v0) < 20000 else 2
@@ -221,6 +224,8 @@ class ColourObjectDetector(ObjectDetector):
         cand = band & ~blob
         if cand.sum() < _MIN_DEPTH_PX:
             cand = band
+        if cand.sum() < _MIN_DEPTH_PX:
+            return None
         rv, cu = np.nonzero(cand)
         P = k.back_project_cv(np.stack([us[cu], vs[rv]], 1), d[rv, cu])
         centre = np.median(P, axis=0)
