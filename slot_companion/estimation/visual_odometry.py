@@ -151,7 +151,7 @@ class VisualOdometry:
         self._p_w = np.asarray(p_w_m, float).reshape(3).copy()
         self._R_w_cv = np.asarray(R_w_c, float) @ R_CV_C.T  # OpenCV camera frame -> world
         self._cov = np.zeros((6, 6)) if cov_6 is None else np.asarray(cov_6, float).copy()
-        self._kf = None  # keyframe: dict(p_w, R_w_cv, cov, X_cv (N,3), id)
+        self._kf = None  # keyframe: dict(p_w, R_w_cv, cov, X_cv (N,3), X_w (N,3) landmarks in the world, id)
         self._kf_count = 0
         self._track_uv = np.zeros((0, 2), np.float32)
         self._track_idx = np.zeros(0, np.int64)
@@ -192,10 +192,10 @@ class VisualOdometry:
         if self._kf is not None and len(self._track_idx) and self._prev_gray is not None:
             uv, idx = self._track(gray, frame, exclude_boxes)
             n_tracked = len(idx)
-            res = self._solve(self._kf["X_cv"][idx], uv, K) if n_tracked >= max(prm.min_inliers, 6) else None
+            res = self._solve(idx, uv, K) if n_tracked >= max(prm.min_inliers, 6) else None
             if res is not None:
-                R_ck, t_ck, inl, cov_rel = res
-                self._apply(R_ck, t_ck, cov_rel)
+                R_w_cv, p_w, inl, cov_rel = res
+                self._apply(R_w_cv, p_w, cov_rel)
                 self._track_uv, self._track_idx = uv[inl], idx[inl]
                 n_inl = int(inl.sum())
                 inlier_w = self._kf["X_w"][self._track_idx]
@@ -244,9 +244,13 @@ class VisualOdometry:
             ok &= mask[vi, ui] > 0
         return p1[ok].astype(np.float32), self._track_idx[ok]
 
-    def _solve(self, X_cv: np.ndarray, uv: np.ndarray, K: np.ndarray):
-        """PnP RANSAC + LM refinement: (R_ck, t_ck, inlier mask, 6x6 covariance in world) or None."""
+    def _solve(self, idx: np.ndarray, uv: np.ndarray, K: np.ndarray):
+        """PnP RANSAC + LM refinement of keyframe landmarks ``idx`` seen at ``uv``.
+
+        (R_w_cv, p_w, inlier mask, 6x6 covariance in world) or None.
+        """
         prm = self.params
+        X_cv = self._kf["X_cv"][idx]
         try:
             ok, rvec, tvec, inl = cv2.solvePnPRansac(
                 X_cv, uv, K, None, self._rvec.copy(), self._tvec.copy(), useExtrinsicGuess=True,
@@ -283,7 +287,7 @@ class VisualOdometry:
         Jpi[:, 1, 2] = -fy * pc[:, 1] / zc**2
         R_w_cv = self._kf["R_w_cv"] @ R_ck.T
         p_w = self._kf["p_w"] - R_w_cv @ tvec.reshape(3)
-        X_w = (X_cv[mask]) @ self._kf["R_w_cv"].T + self._kf["p_w"]
+        X_w = self._kf["X_w"][idx[mask]]
         Rt = R_w_cv.T
         J = np.empty((n, 2, 6))
         J[:, :, :3] = Jpi @ (-Rt)
@@ -294,12 +298,11 @@ class VisualOdometry:
             cov_rel = np.linalg.inv(info + 1e-12 * np.eye(6))
         except np.linalg.LinAlgError:
             return None
-        return R_ck, tvec.reshape(3), mask, cov_rel
+        return R_w_cv, p_w, mask, cov_rel
 
-    def _apply(self, R_ck: np.ndarray, t_ck: np.ndarray, cov_rel: np.ndarray) -> None:
+    def _apply(self, R_w_cv: np.ndarray, p_w: np.ndarray, cov_rel: np.ndarray) -> None:
         kf = self._kf
-        self._R_w_cv = kf["R_w_cv"] @ R_ck.T
-        self._p_w = kf["p_w"] - self._R_w_cv @ t_ck
+        self._R_w_cv, self._p_w = R_w_cv, p_w
         A = np.eye(6)
         A[:3, 3:] = -skew(self._p_w - kf["p_w"])
         self._cov = A @ kf["cov"] @ A.T + cov_rel
