@@ -73,6 +73,16 @@ def test_bad_input_gives_failed_not_an_exception(mpc, x0, pt, why):
     assert np.all(np.isnan(res.u0))  # never a silent control
 
 
+def test_non_finite_time_gives_failed_not_an_index_error(mpc):
+    """A NaN clock once made the warm-start shift index the previous plan at INT_MIN (IndexError)."""
+    state, obj = _state(), _static(mpc)
+    assert mpc.solve(state, obj, 0.0).usable  # a warm start exists, so the shift is computed
+    res = mpc.solve(state, obj, float("nan"))
+    assert res.status is PlanStatus.FAILED and "non-finite time" in res.message
+    assert np.all(np.isnan(res.u0))  # never a silent control
+    assert mpc.solve(state, obj, 0.01).usable  # and it recovers on the next good input
+
+
 def test_infeasible_start_is_reported_not_raised():
     """Far too fast towards the object and the altitude floor: the state bounds cannot all hold."""
     mpc = OtMpc(load_config())

@@ -180,6 +180,14 @@ def test_attitude_from_thrust_axis_keeps_the_axis_and_the_heading():
     assert clipped and np.isclose(np.arccos(quat_to_rot(q)[2, 2]), 0.6)
 
 
+def test_attitude_from_an_inverted_thrust_axis_is_clipped_not_nan():
+    """Axis straight down: once a 0/0 (NaN quaternion, ValueError out of solve); now clipped toward the heading."""
+    q, clipped = attitude_from_thrust_axis(np.array([0.0, 0.0, -1.0]), 0.3, 0.6)
+    R = quat_to_rot(q)
+    assert clipped and np.all(np.isfinite(q)) and np.isclose(np.linalg.norm(q), 1.0)
+    assert np.isclose(np.arccos(R[2, 2]), 0.6) and np.isclose(quat_to_euler(q)[2], 0.3)
+
+
 @pytest.mark.slow
 def test_view_planner_and_sl_mpc_turn_toward_features_keeping_the_object_in_view():
     """Hover on a fixed path point; the object is ahead, the textured patch to its left. With the view
@@ -226,3 +234,19 @@ def test_warm_start_shift_longer_than_two_steps_holds_the_last_input():
         assert warm and U.shape == (mpc.N, mpc.model.nu) and np.all(np.isfinite(U))
         shift = elapsed_s / mpc.dt_s
         np.testing.assert_allclose(U[:, 0], np.minimum(np.arange(mpc.N) + shift, mpc.N - 1), atol=1e-9)
+
+
+def test_views_for_k_1_to_n_on_a_longer_ot_mpc_horizon_are_aligned_with_the_path():
+    """OT-MPC's N (15) differs from SL-MPC's (10): views c_1..c_15 from the view planner must still be read
+    as k = 1..15 (their first row repeated for k = 0), not as k = 0..14 (once they were shifted one stage)."""
+    cfg = load_config([], ["ot_mpc.horizon_steps=15"])
+    mpc = SlMpc(cfg)
+    n_ot = cfg.ot_mpc.horizon_steps
+    x = mpc.model.hover_state(np.array([0.0, 0.0, 1.5]), 0.0, np.array([0.3]))
+    path = np.column_stack([np.linspace(0.0, 1.5, n_ot + 1), np.zeros(n_ot + 1), np.full(n_ot + 1, 1.5)])
+    views = np.array([_view(0.1 * k, -0.5) for k in range(n_ot + 1)])  # c_0..c_15
+    res_short = mpc.solve(0.0, x, path, views[1:])  # c_1..c_15
+    mpc.reset()
+    res_full = mpc.solve(0.0, x, path, np.vstack([views[1:2], views[1:]]))
+    assert res_short.status is PlanStatus.OK and res_full.status is PlanStatus.OK
+    np.testing.assert_allclose(res_short.u_pred, res_full.u_pred, atol=1e-12)

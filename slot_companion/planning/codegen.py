@@ -37,8 +37,9 @@ def compile_cached(fn: ca.Function) -> tuple[ca.Function, bool, str]:
                     [cc, "-O1", "-fPIC", "-shared", str(Path(tmp) / f"{name}.c"), "-o", str(tmp_lib), "-lm"],
                     check=True, capture_output=True, timeout=900,
                 )
-                shutil.copy(str(tmp_lib), str(lib) + ".tmp")
-                os.replace(str(lib) + ".tmp", lib)  # atomic: concurrent builders never load a partial file
+                staged = f"{lib}.{os.getpid()}.tmp"  # one name per builder process: no shared partial file
+                shutil.copy(str(tmp_lib), staged)
+                os.replace(staged, lib)  # atomic: concurrent builders never load a partial file
         return ca.external(fn.name(), str(lib)), True, f"compiled {lib}"
     except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
         return fn, False, f"code generation failed ({type(exc).__name__}: {exc}); using the uncompiled solver"

@@ -145,13 +145,13 @@ class OtMpc:
         # typical steady-state lateral information sqrt(rate / (d e_beta q)), used to scale vech(S)
         self.info_scale = float(np.sqrt(rate_hz / (d_mid * e_beta * q)))
         t0 = time.perf_counter()
-        self._build(config, e_rho, e_beta, q, rate_hz)
+        self._build(e_rho, e_beta, q, rate_hz)
         self.build_s = time.perf_counter() - t0
         self._warm: np.ndarray | None = None
         self._t_prev: float | None = None
 
     # ------------------------------------------------------------------ build
-    def _build(self, config: Config, e_rho: float, e_beta: float, q: float, rate_hz: float) -> None:
+    def _build(self, e_rho: float, e_beta: float, q: float, rate_hz: float) -> None:
         c, N, dt = self.cfg, self.n, self.dt_s
         sc = self.info_scale
         scale = np.concatenate([np.ones(6), np.full(6, sc)])  # physical = scale * scaled
@@ -208,6 +208,7 @@ class OtMpc:
         P_t = ca.SX.sym("p_t", 3, N + 1)
         inf = np.inf
         vmax, umax = np.array(c.v_max_m_s), np.array(c.u_max_m_s2)
+        self._umax = umax
         w, lbw, ubw, hess_blocks = [], [], [], []
         g, lbg, ubg = [], [], []
         J = 0
@@ -246,10 +247,6 @@ class OtMpc:
         nw = int(wv.numel())
         # objective-only convexified Hessian, block-diagonal in the variable order above
         H = ca.diagcat(*hess_blocks) + _REG * ca.SX.eye(nw)
-        lam_f = ca.SX.sym("lam_f")
-        lam_g = ca.SX.sym("lam_g", int(gv.numel()))
-        hess_lag = ca.Function("hess_lag", [wv, pv, lam_f, lam_g], [lam_f * H], ["x", "p", "lam_f", "lam_g"],
-                               ["hess_gamma_x_x"])
 
         stage = NX + NU + NSLACK
         self._idx_x = np.array([np.arange(k * stage, k * stage + NX) for k in range(N + 1)])
@@ -280,6 +277,10 @@ class OtMpc:
         self._qp = ca.conic("ot_mpc_qp", "hpipm", {"h": H.sparsity(), "a": self._lin.sparsity_out("jac_g")}, qp_opts)
         self._nlp = None
         if self.mode == "converge":
+            lam_f = ca.SX.sym("lam_f")
+            lam_g = ca.SX.sym("lam_g", int(gv.numel()))
+            hess_lag = ca.Function("hess_lag", [wv, pv, lam_f, lam_g], [lam_f * H], ["x", "p", "lam_f", "lam_g"],
+                                   ["hess_gamma_x_x"])
             self._nlp = ca.nlpsol(
                 "ot_mpc", "sqpmethod", {"x": wv, "p": pv, "f": J, "g": gv},
                 {
@@ -345,6 +346,8 @@ class OtMpc:
             return self._failed(f"bad input shapes x0 {x0.shape}, p_t {pt.shape}; want ({NX},), ({N + 1}, 3)", t0)
         if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(pt))):
             return self._failed("non-finite state or object prediction", t0)
+        if t_s is not None and not np.isfinite(t_s):
+            return self._failed(f"non-finite time t_s {t_s}", t0)
         lam, vecs = np.linalg.eigh(unvech(x0[6:]))
         if lam[0] <= 0.0:
             return self._failed("information matrix S is not positive definite", t0)
@@ -373,8 +376,7 @@ class OtMpc:
         status = PlanStatus.OK if ok else PlanStatus.NOT_CONVERGED
         xs = w[self._idx_x] * self._scale
         us = w[self._idx_u]
-        umax = np.array(self.cfg.u_max_m_s2)
-        u0 = np.clip(us[0], -umax, umax)
+        u0 = np.clip(us[0], -self._umax, self._umax)
         tr_p = _trace_inverse(xs[:, 6:])
         self._warm, self._t_prev = w, t_s
         return PlanResult(

@@ -26,7 +26,7 @@ import casadi as ca
 import numpy as np
 
 from ..config import Config
-from .quadrotor_model import QuadrotorModel
+from .quadrotor_model import QuadrotorModel, quat_to_rot_sym
 from .result import PlanResult
 from .sl_mpc import REF_OBJ, REF_OBJ_VEL, REF_POS, REF_VEL, Residual, TerminalResidual, WholeBodyOcp
 
@@ -53,8 +53,7 @@ def pampc_cost(model: QuadrotorModel, cfg: Config) -> tuple[Residual, TerminalRe
     s_dot = ca.Function("s_dot", [xs, us, ps, vs], [s_dot_sym])
 
     def terminal(x: ca.SX, ref: ca.SX) -> ca.SX:
-        q = x[L.quat]
-        z_b_xy = ca.vertcat(2 * (q[1] * q[3] + q[0] * q[2]), 2 * (q[2] * q[3] - q[0] * q[1]))  # (R_wb e3)_x, _y
+        z_b_xy = quat_to_rot_sym(x[L.quat])[0:2, 2]  # (R_wb e3)_x, _y
         return ca.vertcat(
             w_pos * (x[L.pos] - ref[REF_POS]),
             np.sqrt(pc.q_velocity) * (x[L.vel] - ref[REF_VEL]),

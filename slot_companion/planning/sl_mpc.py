@@ -393,13 +393,15 @@ class WholeBodyOcp:
 
 def attitude_from_thrust_axis(z_b_w: np.ndarray, yaw_rad: float, max_tilt_rad: float) -> tuple[np.ndarray, bool]:
     """q_wb whose body z axis is ``z_b_w`` (tilted at most ``max_tilt_rad``) and whose heading is
-    ``yaw_rad``; also whether the tilt was clipped."""
+    ``yaw_rad``; also whether the tilt was clipped. An axis pointing straight down (no horizontal
+    direction to keep) is clipped toward the heading."""
     z = np.asarray(z_b_w, dtype=float) / np.linalg.norm(z_b_w)
     tilt = float(np.arccos(np.clip(z[2], -1.0, 1.0)))
     clipped = tilt > max_tilt_rad
     if clipped:
         h = np.hypot(z[0], z[1])
-        z = np.array([z[0] / h * np.sin(max_tilt_rad), z[1] / h * np.sin(max_tilt_rad), np.cos(max_tilt_rad)])
+        d = z[:2] / h if h > 1e-12 else np.array([np.cos(yaw_rad), np.sin(yaw_rad)])
+        z = np.array([d[0] * np.sin(max_tilt_rad), d[1] * np.sin(max_tilt_rad), np.cos(max_tilt_rad)])
     x_c = np.array([np.cos(yaw_rad), np.sin(yaw_rad), 0.0])
     y_b = np.cross(z, x_c)
     y_b /= np.linalg.norm(y_b)
@@ -474,8 +476,9 @@ class SlMpc:
     """SL-MPC (20): tracks the OT-MPC path and drives the camera view to the planned views c_k*.
 
     ``solve(t_s, state, path_w_m, views_w)``: ``state`` = x_r (13 + 2 n_g) in ENU/FLU; ``path_w_m``
-    the OT-MPC path p_b,k* for k = 0..N (or 1..N; the first row is then repeated for k = 0);
-    ``views_w`` c_k* for k = 1..N (unit, world); rows ``sample_dt_s`` apart (default OT-MPC's dt,
+    the OT-MPC path p_b,k* for k = 0..M (or 1..M with M = SL-MPC's N; the first row is then repeated
+    for k = 0); ``views_w`` c_k* for k = 1..M (one row fewer than the path; unit, world; the first
+    row is repeated for k = 0) or k = 0..M; rows ``sample_dt_s`` apart (default OT-MPC's dt,
     resampled to SL-MPC's grid when that differs). Returns a :class:`PlanResult`; see
     :meth:`WholeBodyOcp._setpoints` for the ``extras``.
     """
@@ -503,7 +506,8 @@ class SlMpc:
         if path.ndim == 2 and path.shape[0] == self.N:
             path = np.vstack([path[:1], path])
         views = np.asarray(views_w, dtype=float)
-        if views.ndim == 2 and views.shape[0] == self.N:
+        n_path = path.shape[0] if path.ndim == 2 else self.N + 1  # a (3,) path is a constant k = 0..N
+        if views.ndim == 2 and views.shape[0] == n_path - 1:
             views = np.vstack([views[:1], views])
         dt_in = self.cfg.ot_mpc.dt_s if sample_dt_s is None else sample_dt_s
         return self.ocp.solve_at(

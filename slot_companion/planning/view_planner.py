@@ -15,13 +15,14 @@ The time-based RRT grows a tree of views forward in time, one level per path poi
 a node is added only if tr(I_k) > trace_min, so every root-to-level-N branch satisfies (15).
 Views are sampled only inside the set the gimbal and the vehicle's yaw can reach (hover
 attitude assumed): any azimuth (yaw, pan), elevation in [-tilt_max, -tilt_min] (tilt positive
-looks down; without a tilt joint the elevation is 0). Each extension picks a tree node (the
-deepest one with probability 1/2, otherwise the node nearest to a random reachable view at a
-random level), takes ``samples_per_step`` candidates in its delta_max cone (the node's own view,
-one steered toward the random view, one toward the object as the time-based RRT steers toward its
-rendezvous target, the rest random), and keeps the most informative admissible one. The search stops at the first
-full branch, at ``max_samples`` evaluated views, or when the time left on the injected clock
-(``time_budget_s``) would not cover completing the best branch (at the mean extension time).
+looks down; without a tilt joint the elevation is 0). Each extension picks a tree node (with
+probability ``FRONTIER_BIAS`` the deepest-level node with the largest min tr(I) on its branch,
+otherwise the node nearest to a random reachable view at a random level), takes ``samples_per_step``
+candidates in its delta_max cone (the node's own view, one steered toward the random view, one toward
+the object as the time-based RRT steers toward its rendezvous target, the rest random), and keeps
+the most informative admissible one. The search stops at the first full branch, at ``max_samples``
+evaluated views, or when the time left on the injected clock (``time_budget_s``) would not cover
+completing the best branch (at the mean extension time).
 Without a full branch it returns the best partial one (deepest, then largest min tr(I)),
 completed greedily (most informative view within delta_max at each step), flagged infeasible.
 """
@@ -253,7 +254,7 @@ class ViewPlanner:
             beta = np.arccos(np.clip(views @ bearings[k].T, -1.0, 1.0))
             return visibility(beta, self.info.fov_rad, self.info.vis_a) @ weights[k]
 
-        obj_bearing = [None if o is None else (o - p) / max(np.linalg.norm(o - p), 1e-9) for o, p in zip(objs, path)]
+        obj_bearing = [None if o is None else bearings[k, -1] for k, o in enumerate(objs)]
         n_ext = 0  # extensions so far: their mean time sizes the reserve for the greedy completion
         cap = self.cfg.max_samples
         S = self.cfg.samples_per_step
@@ -275,12 +276,12 @@ class ViewPlanner:
                 break
             n_ext += 1
             target = self._random_reachable(1)[0]
-            if deepest < N and self.rng.uniform() < FRONTIER_BIAS:
+            if self.rng.uniform() < FRONTIER_BIAS:  # deepest < N here: the loop stops at level N
                 lev = deepest
                 cands = by_level[lev]
                 node = max(cands, key=lambda i: min_trace[i])
             else:
-                lev = int(self.rng.integers(0, min(deepest, N - 1) + 1))
+                lev = int(self.rng.integers(0, deepest + 1))
                 cands = by_level[lev]
                 node = cands[int(np.argmax(np.asarray([views[i] for i in cands]) @ target))]
             steer = (target,) if obj_bearing[lev] is None else (target, obj_bearing[lev])
@@ -317,7 +318,8 @@ class ViewPlanner:
         for k in range(len(seq), N):  # greedy completion (infeasible case only)
             steer = () if obj_bearing[k] is None else (obj_bearing[k],)
             cand = np.vstack([last[None, :], self._cone_samples(last, S - 1, steer)])
-            cand = cand[self.reachable(cand)] if np.any(self.reachable(cand)) else cand
+            ok = self.reachable(cand)
+            cand = cand[ok] if np.any(ok) else cand
             tr = score(k, cand)
             b = int(np.argmax(tr))
             last = cand[b]
