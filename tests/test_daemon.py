@@ -213,6 +213,17 @@ def test_run_and_fly_commands_reject_bad_input(capsys):
     assert main(["run", "--set", "mavlink.signing_key_hex=abc"]) == 2
     assert "64 hex digits" in capsys.readouterr().err
     assert main(["fly", "--duration", "0"]) == 2
+    capsys.readouterr()
+
+
+def test_fly_command_unwritable_log_dir_is_an_error_line(tmp_path, capsys):
+    from slot_companion.cli import main
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    assert main(["fly", "--duration", "1", "--log-dir", str(blocker / "logs")]) == 2  # fails before the SITL starts
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "Traceback" not in err
 
 
 def test_vision_state_source_forwards_each_new_vo_estimate_once():
@@ -248,3 +259,24 @@ def test_vision_state_source_forwards_each_new_vo_estimate_once():
     autopilot_cfg = load_config([])
     assert CompanionDaemon(autopilot_cfg, SimpleNamespace(vo_estimate=vo(1.1)), SimpleNamespace())._vision_messages(
         inputs) == ()  # state_source: autopilot forwards nothing
+
+
+def test_takeoff_altitude_is_relative_to_a_known_home_even_at_sea_level():
+    from slot_companion.runtime.daemon import takeoff_altitude_amsl_m
+
+    assert takeoff_altitude_amsl_m(0.0, 1.5) == 1.5  # a home at 0 m AMSL is known (was sent as NaN)
+    assert takeoff_altitude_amsl_m(488.0, 1.5) == 489.5
+    assert math.isnan(takeoff_altitude_amsl_m(None, 1.5))
+
+
+def test_autopilot_stamps_map_through_timesync_never_into_the_future():
+    from types import SimpleNamespace
+
+    from slot_companion.runtime.daemon import autopilot_time_to_local
+
+    synced = SimpleNamespace(to_local_time=lambda t: t - 100.0)  # autopilot clock 100 s ahead of ours
+    assert autopilot_time_to_local(synced, 110.0, 10.2, max_early_s=0.5) == pytest.approx(10.0)
+    assert autopilot_time_to_local(synced, 110.5, 10.2, max_early_s=0.5) == 10.2  # from the future: arrival
+    assert autopilot_time_to_local(synced, 109.0, 10.2, max_early_s=0.5) == 10.2  # implausibly old: arrival
+    assert autopilot_time_to_local(synced, 109.5, 10.2, max_early_s=1.0) == pytest.approx(9.5)
+    assert autopilot_time_to_local(SimpleNamespace(to_local_time=lambda t: None), 110.0, 10.2, 0.5) == 10.2

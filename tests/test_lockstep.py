@@ -94,6 +94,12 @@ def test_short_runs_are_deterministic_and_the_log_is_json_lines(tmp_path):
     row = json.loads(lines[-1])
     assert row["setpoint"]["source"] in ("sl_mpc", "fallback_shifted") and "status" in row
 
+    def no_nan(name):
+        raise ValueError(f"{name} is not JSON")
+
+    first = json.loads(lines[1], parse_constant=no_nan)  # strict JSON: no NaN before the object is seen
+    assert first["obj_est"] == [None, None, None]
+
 
 def test_cli_eval_json_and_bad_input():
     cmd = [sys.executable, "-m", "slot_companion", "eval", "--scenario", "station", "--duration", "0.5", "--json"]

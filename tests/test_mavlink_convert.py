@@ -180,6 +180,7 @@ def test_body_rate_target_round_trip():
         (_sp(q=(math.cos(0.5), math.sin(0.5), 0, 0)), "attitude"),  # 1 rad of roll > max_tilt_rad 0.7
         (_sp(rates=(math.inf, 0, 0)), "body_rate"),
         (_sp(rates=(0, 0, 5.0)), "body_rate"),
+        (_sp(rates=(0.0, 0.0)), "body_rate"),  # wrong shape: refused, not a bare ValueError from reshape
         (_sp(), "velocity"),
     ],
 )

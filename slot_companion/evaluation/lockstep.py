@@ -35,6 +35,7 @@ import numpy as np
 
 from ..config import Config
 from ..perception.frames import Frame, Intrinsics
+from ..runtime.flight_log import jsonable
 from ..runtime.pipeline import CycleInputs, Pipeline, VehicleState
 from .bench import timing_summary
 from .metrics import ate_rmse, rpe_rmse
@@ -199,7 +200,7 @@ def run_lockstep(
             for key, val in row.items():
                 cols[key].append(val)
             if log is not None:
-                log.write(json.dumps(_log_row(row, sp, stt)) + "\n")
+                log.write(json.dumps(jsonable(_log_row(row, sp, stt)), allow_nan=False) + "\n")  # NaN -> null
 
             if config.failsafe.object_lost_action == "land" and obj.get("seen") and obj.get("lost"):
                 veh.land()  # as the daemon does: AUTO.LAND, the pipeline's setpoints no longer flown

@@ -185,7 +185,9 @@ def attitude_target(
         q_nf = quat_enu_flu_to_ned_frd(q)
         return AttitudeTarget(TYPE_MASK_ATTITUDE, [float(v) for v in q_nf], 0.0, 0.0, 0.0, thrust)
     if setpoint_type == "body_rate":
-        w = _finite("body-rate setpoint", setpoint.body_rates_b_rad_s, SetpointRejected).reshape(3)
+        w = _finite("body-rate setpoint", setpoint.body_rates_b_rad_s, SetpointRejected).reshape(-1)
+        if w.shape != (3,):
+            raise SetpointRejected(f"body-rate setpoint must have 3 elements, got {w.shape[0]}")
         lim = np.asarray(body_rate_max_rad_s, dtype=float)
         if np.any(np.abs(w) > lim + _BOUND_TOL):
             raise SetpointRejected(f"body rates {w.tolist()} rad/s exceed {lim.tolist()}")

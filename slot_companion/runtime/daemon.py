@@ -102,6 +102,16 @@ class MissionResult:
 
 
 # ------------------------------------------------------------------------------------------ telemetry
+def autopilot_time_to_local(link: MavlinkLink, t_autopilot_s: float, arrival_s: float, max_early_s: float) -> float:
+    """An autopilot-clock stamp (s) on our clock through TIMESYNC, never later than ``arrival_s`` (the sync has
+    sub-ms errors); ``arrival_s`` itself before the sync has answered or when the mapped time is implausible
+    (``max_early_s`` or more before arrival)."""
+    t = link.to_local_time(t_autopilot_s)
+    if t is None or not arrival_s - max_early_s < t:
+        return arrival_s
+    return min(t, arrival_s)
+
+
 class Telemetry:
     """Latest vehicle state assembled from telemetry. Times on the daemon's clock."""
 
@@ -116,10 +126,7 @@ class Telemetry:
         self.status_texts: list[str] = []
 
     def _stamp(self, time_boot_ms: int, arrival: float) -> float:
-        t = self.link.to_local_time(time_boot_ms * 1e-3)
-        if t is None or not arrival - 0.5 < t:  # no sync yet, or implausible: arrival time
-            return arrival
-        return min(t, arrival)  # never from the future (the sync has sub-ms errors)
+        return autopilot_time_to_local(self.link, time_boot_ms * 1e-3, arrival, max_early_s=0.5)
 
     def on_message(self, msg) -> None:
         now = self.clock()
@@ -220,7 +227,7 @@ class Counters:
     gap_ms: list = field(default_factory=list, repr=False)  # intervals between setpoint sends while streaming
 
     def as_dict(self) -> dict:
-        d = {k: v for k, v in dataclasses.asdict(self).items() if k not in ("solve_ms", "gap_ms")}
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("solve_ms", "gap_ms")}
         for name, samples in (("cycle_ms", self.solve_ms), ("setpoint_interval_ms", self.gap_ms)):
             if samples:
                 a = np.asarray(samples)
@@ -349,9 +356,7 @@ class CompanionDaemon:
                     await asyncio.sleep(1.0)
                     continue
                 if self.frame_clock == "autopilot":
-                    arrival = self.clock()
-                    t = self.link.to_local_time(frame.t_s)
-                    t = arrival if t is None or not arrival - 1.0 < t else min(t, arrival)
+                    t = autopilot_time_to_local(self.link, frame.t_s, self.clock(), max_early_s=1.0)
                     frame = dataclasses.replace(frame, t_s=t)
                 self.counters.frames += 1
                 if self._frame is not None:
@@ -616,7 +621,7 @@ class CompanionDaemon:
 
         self._set_phase("takeoff")
         alt = cfg.runtime.flight_altitude_m
-        await self.link.command(mav.MAV_CMD_NAV_TAKEOFF, [math.nan] * 6 + [home_amsl + alt if home_amsl else math.nan])
+        await self.link.command(mav.MAV_CMD_NAV_TAKEOFF, [math.nan] * 6 + [takeoff_altitude_amsl_m(home_amsl, alt)])
 
         def climbed() -> bool:
             st = self.telemetry.vehicle_state()
@@ -789,6 +794,12 @@ class CompanionDaemon:
         except (LinkError, DaemonError) as exc:
             self._mark("safe_end_failed", message=str(exc))
             log.error("could not land / disarm: %s", exc)
+
+
+def takeoff_altitude_amsl_m(home_amsl_m: float | None, altitude_m: float) -> float:
+    """MAV_CMD_NAV_TAKEOFF param 7: ``altitude_m`` above home (m AMSL); NaN (the autopilot's default) if home
+    is unknown. A home at 0 m AMSL is a known home."""
+    return math.nan if home_amsl_m is None else home_amsl_m + altitude_m
 
 
 def _summary(inputs: CycleInputs, t0: float) -> dict:

@@ -130,7 +130,6 @@ class Pipeline:
         self.axes = config.gimbal.axes
         self.n_g = config.gimbal.n_g
         self.perception = ObjectPerception.from_config(config)
-        self.vo = VisualOdometry.from_config(config)
         self.feature_map = FeatureMap.from_config(config.perception)
         self.ot_mpc = OtMpc(config)
         self._rng = rng

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..mavlink.link import LinkError
 from .daemon import Mission, MissionResult, serve
 from .flight_log import read_flight_log
 
@@ -217,6 +218,11 @@ def fly_command(config, args) -> int:
     if not args.duration > 0:
         print("error: --duration must be > 0", file=sys.stderr)
         return 2
-    _, summary = fly(config, scenario=args.scenario, duration_s=args.duration, seed=args.seed, log_dir=args.log_dir)
+    try:
+        _, summary = fly(config, scenario=args.scenario, duration_s=args.duration, seed=args.seed,
+                         log_dir=args.log_dir)  # fmt: skip
+    except (LinkError, ValueError, OSError) as exc:  # e.g. an unwritable log directory: one line, no traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps(summary) if args.json else json.dumps(summary, indent=2))
     return 0 if summary["ok"] else 1
