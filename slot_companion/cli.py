@@ -111,7 +111,7 @@ def _fly_args(parser: argparse.ArgumentParser) -> None:
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
-    from .runtime.sitl_mission import fly_command
+    from .evaluation.sitl_mission import fly_command
 
     return fly_command(config_from_args(args), args)
 

@@ -230,7 +230,7 @@ def test_vision_state_source_forwards_each_new_vo_estimate_once():
     """state_source: vision -> ODOMETRY + VISION_POSITION_ESTIMATE per new, finite VO estimate; none when lost."""
     from types import SimpleNamespace
 
-    from slot_companion.estimation.visual_odometry import VoEstimate
+    from slot_companion.localization.visual_odometry import VoEstimate
     from slot_companion.runtime.pipeline import CycleInputs, VehicleState
 
     cfg = load_config([], ["runtime.state_source=vision"])

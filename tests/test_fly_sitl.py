@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 
 from slot_companion.config import load_config
-from slot_companion.runtime.sitl_mission import fly
+from slot_companion.evaluation.sitl_mission import fly
 
 
 @pytest.mark.slow

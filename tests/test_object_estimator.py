@@ -13,7 +13,7 @@ from slot_companion.estimation.information_filter import (
 )
 from slot_companion.estimation.measurement import sample_measurement
 from slot_companion.estimation.predictor import ConstantVelocityPredictor
-from slot_companion.evaluation.chase import look_at_w_c
+from slot_companion.geometry import look_at_w_c
 
 WHITE = ["object_estimator.noise_correlation_s=0"]
 

@@ -11,12 +11,15 @@ import socket
 
 import numpy as np
 import pytest
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.gimbal import ControlMode, GimbalAsync, GimbalMode, SendMode
+from mavsdk.asyncio.plugins.offboard import Attitude, AttitudeRate, OffboardAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
 from sitl.mavlink_server import enu_to_ned, quat_enu_flu_to_ned_frd
 from sitl.rotations import matrix_to_euler_zyx, quat_to_rot
 from sitl.runner import RunnerOptions, start_in_thread
-
-mavsdk = pytest.importorskip("mavsdk.asyncio")
 
 
 def _free_udp_port() -> int:
@@ -41,11 +44,6 @@ def _truth_euler_ned_deg(vehicle):
 @pytest.mark.slow
 @pytest.mark.asyncio
 async def test_unmodified_mavsdk_client_flies_the_sitl():
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-    from mavsdk.asyncio.plugins.action import ActionAsync
-    from mavsdk.asyncio.plugins.gimbal import ControlMode, GimbalAsync, GimbalMode, SendMode
-    from mavsdk.asyncio.plugins.offboard import Attitude, AttitudeRate, OffboardAsync
-    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     port = _free_udp_port()
     runner, thread, stop = start_in_thread(

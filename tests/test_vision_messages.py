@@ -8,8 +8,6 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from slot_companion.estimation.state_source import NavState, select_nav_state
-from slot_companion.estimation.visual_odometry import VoEstimate
 from slot_companion.geometry import (
     T_NED_ENU,
     euler_to_rot,
@@ -20,6 +18,8 @@ from slot_companion.geometry import (
     rot_to_euler,
     rot_to_quat,
 )
+from slot_companion.localization.state_source import NavState, select_nav_state
+from slot_companion.localization.visual_odometry import VoEstimate
 from slot_companion.mavlink.vision_messages import (
     from_upper_triangle,
     odometry_message,

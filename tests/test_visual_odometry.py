@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from slot_companion.config import load_config
-from slot_companion.estimation.visual_odometry import VisualOdometry
 from slot_companion.evaluation.metrics import ate_rmse
 from slot_companion.evaluation.perception_bench import orbit_pose, run_perception
 from slot_companion.geometry import gimbal_rotation, rotation_angle
+from slot_companion.localization.visual_odometry import VisualOdometry
 from slot_companion.perception.frames import Frame, Intrinsics
 
 CFG = load_config([])

@@ -1,1 +1,1 @@
-"""Measurement model and FIM, object information filter, Kalman predictor, visual odometry."""
+"""Object estimation: measurement model and FIM (3)-(6), object information filter (7), Kalman predictor."""

@@ -19,27 +19,14 @@ from ..config import Config
 ENTRIES: dict[str, str] = {
     "sitl_camera": "slot_companion.evaluation.sitl_bench:camera",
     "sitl_physics": "slot_companion.evaluation.sitl_bench:physics",
-    "ot_mpc": "slot_companion.planning.ot_mpc:bench",
-    "sl_mpc": "slot_companion.planning.sl_mpc:bench",
-    "view_planner": "slot_companion.planning.view_planner:bench",
-    "pampc": "slot_companion.planning.pampc:bench",
-    "cycle": "slot_companion.planning.sl_mpc:bench_cycle",
+    "ot_mpc": "slot_companion.evaluation.planner_bench:ot_mpc",
+    "sl_mpc": "slot_companion.evaluation.planner_bench:sl_mpc",
+    "view_planner": "slot_companion.evaluation.planner_bench:view_planner",
+    "pampc": "slot_companion.evaluation.planner_bench:pampc",
+    "cycle": "slot_companion.evaluation.planner_bench:cycle",
     "perception": "slot_companion.evaluation.perception_bench:perception",
     "lockstep": "slot_companion.evaluation.lockstep:bench",
 }
-
-
-def timing_summary(samples_s: Iterable[float]) -> dict:
-    """Median, 99th percentile and count of durations given in seconds, reported in ms."""
-    arr = np.asarray(list(samples_s), dtype=float) * 1e3
-    if arr.size == 0:
-        raise ValueError("no timing samples")
-    return {
-        "median_ms": round(float(np.median(arr)), 4),
-        "p99_ms": round(float(np.percentile(arr, 99)), 4),
-        "max_ms": round(float(arr.max()), 4),
-        "n": int(arr.size),
-    }
 
 
 def timed(fn: Callable[[], object]) -> tuple[object, float]:

@@ -20,6 +20,7 @@ from ..config import Config
 from ..estimation.information_filter import ObjectInformationFilter
 from ..estimation.measurement import measurement_cam, sample_measurement
 from ..estimation.predictor import ConstantVelocityPredictor
+from ..geometry import look_at_w_c
 from ..planning.ot_mpc import OtMpc, vech
 from ..planning.result import PlanStatus
 
@@ -41,17 +42,6 @@ def object_position_w_m(motion: str, t_s: float) -> np.ndarray:
         th = ELLIPSE_RATE_RAD_S * t_s
         return np.array([a * np.sin(th), b * (1.0 - np.cos(th)), 0.0])
     raise ValueError(f"unknown motion {motion!r}; known: {MOTIONS}")
-
-
-def look_at_w_c(p_c_w: np.ndarray, p_t_w: np.ndarray) -> np.ndarray:
-    """Camera-to-world rotation R_w_c of a paper camera (optical axis +x, z up-ish) looking at p_t_w."""
-    c = p_t_w - p_c_w
-    c = c / max(np.linalg.norm(c), 1e-9)
-    y = np.cross([0.0, 0.0, 1.0], c)
-    if np.linalg.norm(y) < 1e-6:
-        y = np.array([0.0, 1.0, 0.0])
-    y = y / np.linalg.norm(y)
-    return np.column_stack([c, y, np.cross(c, y)])
 
 
 @dataclass(frozen=True)

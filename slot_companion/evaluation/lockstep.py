@@ -37,7 +37,7 @@ from ..config import Config
 from ..perception.frames import Frame, Intrinsics
 from ..runtime.flight_log import jsonable
 from ..runtime.pipeline import CycleInputs, Pipeline, VehicleState
-from .bench import timing_summary
+from ..timing import timing_summary
 from .metrics import ate_rmse, rpe_rmse
 
 #: rad, body tilt beyond which the vehicle counts as out of control (crashed)

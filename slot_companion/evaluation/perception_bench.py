@@ -19,12 +19,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import Config
-from ..estimation.visual_odometry import VisualOdometry
 from ..geometry import euler_to_rot, gimbal_rotation, rot_x, rot_y, rot_z
+from ..localization.visual_odometry import VisualOdometry
 from ..perception.feature_map import FeatureMap
 from ..perception.frames import Frame, Intrinsics
 from ..perception.object_detector import ObjectPerception
-from .bench import timing_summary
+from ..timing import timing_summary
 
 
 def orbit_pose(t_s: float, centre_w_m=(0.0, 0.0, 0.1), radius_m: float = 1.6, altitude_m: float = 1.5):

@@ -23,7 +23,7 @@ def camera(config: Config, rng: np.random.Generator) -> dict:
     from sitl.rotations import euler_zyx
     from sitl.scenario import load_scenario
 
-    from .bench import timing_summary
+    from ..timing import timing_summary
 
     keys = ("width_px", "height_px", "fx_px", "fy_px", "cx_px", "cy_px", "depth_min_m", "depth_max_m", "rate_hz")
     spec = CameraSpec(**{k: getattr(config.camera, k) for k in keys})
@@ -61,7 +61,7 @@ def physics(config: Config, rng: np.random.Generator) -> dict:
     from sitl.rotations import euler_zyx, matrix_to_quat
     from sitl.vehicle import SimVehicle
 
-    from .bench import timing_summary
+    from ..timing import timing_summary
 
     v = SimVehicle(rng=rng, start_pos_w_m=(0.0, 0.0, 2.0), in_air=True)
     hover = v.af.hover_thrust

@@ -92,3 +92,15 @@ def gimbal_rotation(theta_rad: Sequence[float], axes: Sequence[str]) -> np.ndarr
 def view_vector(R_w_b: np.ndarray, theta_rad: Sequence[float], axes: Sequence[str]) -> np.ndarray:
     """Camera view direction in the world, c = R_W^b R_C^b(theta) e1, eq. (2)."""
     return np.asarray(R_w_b, dtype=float) @ gimbal_rotation(theta_rad, axes)[:, 0]
+
+
+def look_at_w_c(p_c_w: np.ndarray, p_t_w: np.ndarray) -> np.ndarray:
+    """Camera-to-world rotation R_w_c of a paper camera (optical axis +x, z up-ish) at ``p_c_w`` (m, world)
+    looking at ``p_t_w`` (m, world); the camera's y axis is horizontal (no roll about the optical axis)."""
+    c = p_t_w - p_c_w
+    c = c / max(np.linalg.norm(c), 1e-9)
+    y = np.cross([0.0, 0.0, 1.0], c)
+    if np.linalg.norm(y) < 1e-6:
+        y = np.array([0.0, 1.0, 0.0])
+    y = y / np.linalg.norm(y)
+    return np.column_stack([c, y, np.cross(c, y)])

@@ -124,7 +124,7 @@ class Subscription:
     async def get(self, timeout_s: float):
         try:
             return await asyncio.wait_for(self.queue.get(), timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise LinkError(f"no {self._describe()} within {timeout_s:g} s") from None
 
     def _describe(self) -> str:
@@ -386,7 +386,7 @@ class MavlinkLink:
             raise LinkError("link not started")
         try:
             await asyncio.wait_for(self._autopilot_seen.wait(), timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise LinkError(f"no autopilot heartbeat on {self.url} within {timeout_s:g} s") from None
         return self.autopilot
 
@@ -423,7 +423,7 @@ class MavlinkLink:
                     while True:
                         try:
                             ack = await asyncio.wait_for(acks.get(), max(0.0, deadline - self.clock()))
-                        except asyncio.TimeoutError:
+                        except TimeoutError:
                             break  # resend
                         if ack.result == mav.MAV_RESULT_IN_PROGRESS:
                             deadline = self.clock() + in_progress_timeout_s

@@ -423,26 +423,3 @@ def _trace_inverse(vech_s: np.ndarray) -> np.ndarray:
     lam = np.linalg.eigvalsh(S)
     with np.errstate(divide="ignore"):
         return np.where(lam[:, 0] > 0, np.sum(1.0 / np.abs(lam), axis=1), np.inf)
-
-
-def bench(config: Config, rng: np.random.Generator) -> dict:
-    """``slot-companion bench`` entry: per-cycle OT-MPC solve time over >= 500 closed-loop cycles.
-
-    Runs the point-mass chase (ellipse, 100 Hz control, RTI unless configured otherwise) and times
-    every solve; reports the one-time build time too.
-    """
-    from ..evaluation.bench import timing_summary
-    from ..evaluation.chase import run_chase
-
-    t0 = time.perf_counter()
-    planner = OtMpc(config)
-    build_s = time.perf_counter() - t0
-    rate_hz = config.runtime.control_rate_hz
-    result = run_chase(config, "ellipse", max(6.0, 600 / rate_hz), rng, planner=planner, settle_s=1.0)
-    out = timing_summary(result.solve_time_s)
-    out.update(
-        build_s=round(build_s, 3), mode=config.ot_mpc.mode, objective=config.ot_mpc.objective,
-        codegen=planner.codegen_used, failed=result.n_failed, mean_tr_p_m2=round(result.mean_tr_p_m2, 5),
-        mean_distance_m=round(result.mean_distance_m, 3),
-    )
-    return out

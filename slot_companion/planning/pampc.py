@@ -115,26 +115,3 @@ class Pampc:
             object_vel_w_m_s=np.zeros(3) if object_vel_w_m_s is None else object_vel_w_m_s,
             sample_dt_s=self.cfg.ot_mpc.dt_s if sample_dt_s is None else sample_dt_s,
         )  # fmt: skip
-
-
-def bench(config: Config, rng: np.random.Generator) -> dict:
-    """PAMPC closed-loop timing: 600 cycles at 100 Hz on the model, a static object off to the side."""
-    from ..evaluation.bench import timing_summary
-
-    mpc = Pampc(config)
-    model = mpc.model
-    x = model.hover_state(np.array([0.0, 0.0, 1.5]), 0.0, np.full(config.gimbal.n_g, 0.3))
-    x[:3] += rng.normal(0.0, 0.05, 3)
-    obj = np.array([1.5, 1.0, 0.0])
-    dt = 1.0 / config.runtime.control_rate_hz
-    times, failed = [], 0
-    for i in range(600):
-        res = mpc.solve(i * dt, x, np.array([0.0, 0.0, 1.5]), obj)
-        times.append(res.solve_time_s)
-        failed += not res.usable
-        x = model.step(x, res.u0, dt, substeps=2)
-    out = timing_summary(times)
-    out["failed"] = failed
-    s = mpc.projection(x, obj)
-    out["final_off_axis_deg"] = round(float(np.degrees(np.arctan(np.linalg.norm(s)))), 3)
-    return out

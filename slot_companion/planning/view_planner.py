@@ -336,30 +336,3 @@ class ViewPlanner:
             nodes=len(views),
             elapsed_s=self.clock() - t_start,
         )
-
-
-def bench(config: Config, rng: np.random.Generator) -> dict:
-    """View planner timing over 500 calls on a 300-feature textured patch along a moving path."""
-    from ..evaluation.bench import timing_summary
-
-    planner = ViewPlanner(config, rng=np.random.default_rng(config.view_planner.seed))
-    N = config.sl_mpc.horizon_steps
-    dt = config.sl_mpc.dt_s
-    feats = np.column_stack([rng.uniform(0.0, 6.0, 300), rng.uniform(-3.0, 3.0, 300), np.zeros(300)])
-    times, feasible, samples = [], 0, []
-    view = np.array([np.cos(0.6), 0.0, -np.sin(0.6)])
-    for i in range(500):
-        t = i * 0.1
-        start = np.array([0.3 * np.sin(0.2 * t), 0.3 * np.cos(0.2 * t), 1.5])
-        path = start + np.outer(np.arange(1, N + 1) * dt, [0.3, 0.0, 0.0])
-        obj = path + np.array([1.5, 0.0, -1.3])
-        seq = planner.plan(view, path, feats, obj)
-        times.append(seq.elapsed_s)
-        feasible += seq.feasible
-        samples.append(seq.samples)
-        view = seq.views_w[0]
-    out = timing_summary(times)
-    out["feasible_fraction"] = round(feasible / len(times), 3)
-    out["median_samples"] = int(np.median(samples))
-    out["time_budget_ms"] = config.view_planner.time_budget_s * 1e3
-    return out

@@ -56,6 +56,7 @@ from ..mavlink import convert
 from ..mavlink.link import LinkError, MavlinkLink
 from ..mavlink.vision_messages import vo_messages
 from ..perception.frames import Frame, FrameCorrupt, FrameSourceClosed, FrameStalled
+from ..timing import timing_summary
 from .flight_log import FlightLog, jsonable
 from .pipeline import CycleInputs, CycleOutputs, VehicleState
 
@@ -230,9 +231,7 @@ class Counters:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("solve_ms", "gap_ms")}
         for name, samples in (("cycle_ms", self.solve_ms), ("setpoint_interval_ms", self.gap_ms)):
             if samples:
-                a = np.asarray(samples)
-                d[name] = {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
-                           "n": int(a.size)}  # fmt: skip
+                d[name] = timing_summary(np.asarray(samples) / 1e3)
         return d
 
 

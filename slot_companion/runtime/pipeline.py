@@ -21,7 +21,7 @@ One :meth:`Pipeline.step` (frames: world ENU, body FLU, quaternions w x y z):
    planners fly in (with ``state_source: autopilot`` each frame's landmarks are placed relative to
    the autopilot's camera pose, so that VO drift does not move the map); z, V -> filter and
    predictor, at the camera position of the selected state source.
-4. The state the planners fly on: ``runtime.state_source`` (``estimation.state_source``). With
+4. The state the planners fly on: ``runtime.state_source`` (``localization.state_source``). With
    ``vision`` and VO lost / stale, status ``nav_invalid``: a position hold flown on the autopilot's own
    state (no OT-MPC; the camera stays on the object while it is tracked); without a fresh autopilot
    state either, the supervisor's level hover-thrust setpoint.
@@ -52,9 +52,9 @@ import numpy as np
 from ..config import Config
 from ..estimation.information_filter import EstimatorInputError, ObjectInformationFilter
 from ..estimation.predictor import ConstantVelocityPredictor
-from ..estimation.state_source import NavState, select_nav_state
-from ..estimation.visual_odometry import VisualOdometry, VoEstimate
 from ..geometry import gimbal_rotation, quat_to_euler, quat_to_rot
+from ..localization.state_source import NavState, select_nav_state
+from ..localization.visual_odometry import VisualOdometry, VoEstimate
 from ..perception.feature_map import FeatureMap
 from ..perception.frames import Frame
 from ..perception.object_detector import ObjectMeasurement, ObjectPerception

@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from ..mavlink.link import LinkError
-from .daemon import Mission, MissionResult, serve
-from .flight_log import read_flight_log
+from ..runtime.daemon import Mission, MissionResult, serve
+from ..runtime.flight_log import read_flight_log
+from ..timing import timing_summary
 
 SITL_START_TIMEOUT_S = 20.0
 SITL_STOP_TIMEOUT_S = 10.0
@@ -150,12 +151,11 @@ def flight_log_summary(path: str | Path) -> dict:
                 tr_p.append(obj["tr_p_m2"])
         elif kind == "summary":
             summary = r
-    a = np.asarray([c for c in cycle_ms if c is not None and math.isfinite(c)])
+    finite_s = [c / 1e3 for c in cycle_ms if c is not None and math.isfinite(c)]
     out = {"cycles": len(cycle_ms), "pipeline_errors": errors, "setpoint_sources": sources, "pipeline_modes": modes,
            "complete": summary is not None}  # fmt: skip
-    if a.size:
-        out["cycle_ms"] = {"median": round(float(np.median(a)), 2), "p99": round(float(np.percentile(a, 99)), 2),
-                           "max": round(float(a.max()), 2)}  # fmt: skip
+    if finite_s:
+        out["cycle_ms"] = timing_summary(finite_s)
     if tr_p:
         out["tracking_tr_p_m2_mean"] = float(np.mean(tr_p))
     return out

@@ -1,0 +1,1 @@
+"""Own-pose estimation: RGB-D visual odometry and the state-source selection (autopilot or vision)."""
