@@ -2,7 +2,8 @@
 # as measured by tests/test_object_detector.py (NEES) on rendered frames at 1-4 m, object anywhere in
 # the image, vehicle at 0.8-2.5 m altitude. Calibrated on 1061 detections (render seed 100), checked
 # on others. Use: slot-companion ... --config config/sensor_sitl.yaml
-# These are far below the paper-scale defaults: the SITL renderer has no depth bias, blur or latency,
+# These are far below the chosen defaults (the paper prints no values): the SITL renderer has no depth bias,
+# blur or latency,
 # so the error left is the rasterization of the tag (about 1 mm at 1 m, 1.3 mm per axis at 3-4 m).
 sensor_model:
   e_rho: 1.7e-7                   # range variance = r^2 e_rho (std 0.041 % of r)  [ours, measured]

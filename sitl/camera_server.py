@@ -1,6 +1,6 @@
 """Camera frame server: rendered RGB-D frames to the companion over a local stream socket.
 
-Protocol: ``sitl/CAMERA_PROTOCOL.md`` (64-byte little-endian header with magic, version,
+Protocol: ``docs/camera-protocol.md`` (64-byte little-endian header with magic, version,
 sequence, timestamp, size, intrinsics, payload lengths and CRC-32, then RGB8 and uint16 depth in
 mm; no pose).
 
@@ -33,7 +33,7 @@ import numpy as np
 
 MAGIC = b"SLCF"
 VERSION = 1
-#: header layout, see CAMERA_PROTOCOL.md: magic, version, header_len, sequence, timestamp_ns,
+#: header layout, see docs/camera-protocol.md: magic, version, header_len, sequence, timestamp_ns,
 #: width, height, flags, fx, fy, cx, cy, depth_unit_m, rgb_len, depth_len, crc32
 HEADER = struct.Struct("<4sHHQqHHI4ffIII")
 FLAG_DEPTH = 1

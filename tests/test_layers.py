@@ -41,16 +41,19 @@ def test_contracts_are_kept():
     ("module", "line", "named"),
     [
         # planning may not reach up into evaluation (the old planner bench() did)
-        ("slot_companion/planning/ot_mpc.py", "from ..evaluation import chase  # noqa", "slot_companion.planning.ot_mpc"),
+        ("slot_companion/planning/ot_mpc.py", "from ..evaluation import chase  # noqa",
+         "slot_companion.planning.ot_mpc"),
         # the runtime that flies the drone may not depend on the simulator
-        ("slot_companion/runtime/daemon.py", "import sitl.world  # noqa", "slot_companion.runtime.daemon -> sitl.world"),
+        ("slot_companion/runtime/daemon.py", "import sitl.world  # noqa",
+         "slot_companion.runtime.daemon -> sitl.world"),
         # the simulator never imports the companion
         ("sitl/world.py", "import slot_companion.geometry  # noqa", "sitl.world -> slot_companion.geometry"),
         # estimation sits below perception
         ("slot_companion/estimation/measurement.py", "from ..perception import features  # noqa",
          "slot_companion.estimation.measurement -> slot_companion.perception.features"),
         # a cycle between two planning modules
-        ("slot_companion/planning/result.py", "from . import ot_mpc  # noqa", "cycles are allowed in slot_companion.planning"),
+        ("slot_companion/planning/result.py", "from . import ot_mpc  # noqa",
+         "cycles are allowed in slot_companion.planning"),
     ],
 )
 def test_a_wrong_import_breaks_a_contract_and_is_named(tree, module, line, named):

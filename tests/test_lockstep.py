@@ -59,7 +59,7 @@ def test_ellipse_moving_object_is_tracked():
 
     With an object-dominant view weight (the paper's "rather large" w_T): at w_T = 10 and at the
     default 100 the view planner can turn the camera to nearby floor texture and the robot leaves the
-    image (at 100, seeds 0 and 1 of this run lose it, 2 and 3 do not; see the README's lockstep section).
+    image (at 100, seeds 0 and 1 of this run lose it, 2 and 3 do not; see docs/results/closed-loop.md).
     """
     cfg = load_config([], ["view_planner.w_t=300"])
     r = run_lockstep(cfg, _ellipse_starting_at(1.0), 10.0, seed=1)

@@ -14,7 +14,8 @@ from slot_companion.perception.frames import Frame, Intrinsics
 from slot_companion.perception.object_detector import ArucoObjectDetector, ObjectPerception
 
 ROOT = Path(__file__).resolve().parents[1]
-#: the measured SITL noise of each detector (the defaults are paper-scale, see README "Perception and VO")
+#: the measured SITL noise of each detector (the defaults are chosen, not measured:
+#: see docs/design/perception-and-vo.md)
 SENSOR = {"aruco": ROOT / "config/sensor_sitl.yaml", "colour": ROOT / "config/sensor_sitl_colour.yaml"}
 
 

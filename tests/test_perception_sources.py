@@ -111,7 +111,7 @@ def _serve_bytes(payloads: list[bytes]) -> tuple[socket.socket, threading.Thread
 
 
 def _wire(rgb: np.ndarray, depth: np.ndarray | None, seq: int = 0, t_s: float = 0.0, crc_delta: int = 0) -> bytes:
-    """A frame encoded from CAMERA_PROTOCOL.md (not from the server's code)."""
+    """A frame encoded from docs/camera-protocol.md (not from the server's code)."""
     h, w = rgb.shape[:2]
     rb = rgb.tobytes()
     db = b"" if depth is None else depth.astype("<u2").tobytes()

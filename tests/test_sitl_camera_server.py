@@ -1,4 +1,4 @@
-"""Camera socket server (sitl/camera_server.py) against the protocol of sitl/CAMERA_PROTOCOL.md."""
+"""Camera socket server (sitl/camera_server.py) against the protocol of docs/camera-protocol.md."""
 
 from __future__ import annotations
 

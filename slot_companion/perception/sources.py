@@ -31,7 +31,7 @@ import numpy as np
 from .frames import Frame, FrameCorrupt, FrameSource, FrameSourceClosed, FrameStalled, Intrinsics
 
 # --------------------------------------------------------------------------- SITL camera socket
-#: v1 header of sitl/CAMERA_PROTOCOL.md: magic, version, header_len, sequence, timestamp_ns,
+#: v1 header of docs/camera-protocol.md: magic, version, header_len, sequence, timestamp_ns,
 #: width, height, flags, fx, fy, cx, cy, depth_unit_m, rgb_len, depth_len, crc32.
 _HEADER = struct.Struct("<4sHHQqHHI4ffIII")
 _MAGIC = b"SLCF"
@@ -41,7 +41,7 @@ _MAX_PAYLOAD_B = 64 * 1024 * 1024
 
 
 class SitlCameraSource(FrameSource):
-    """Client of the SITL camera server (protocol v1, ``sitl/CAMERA_PROTOCOL.md``).
+    """Client of the SITL camera server (protocol v1, ``docs/camera-protocol.md``).
 
     Connects on the first :meth:`read` (TCP ``host:port`` or the Unix socket ``unix_path``).
     A read that gets no complete frame within ``timeout_s`` raises ``FrameStalled`` and keeps
