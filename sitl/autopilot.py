@@ -15,8 +15,10 @@ true state as its position/attitude source, as if it had a perfect estimator.
   OFFBOARD. No setpoint for longer than ``COM_OF_LOSS_T`` s -> ``COM_OBL_RC_ACT``: 0 position
   (POSCTL hold), 4 land, 5 hold (AUTO.LOITER), 6/7 disarm; 1 altitude, 2 stabilized and 3 return
   are not modelled and hold position (POSCTL) instead.
-- Offboard setpoints: attitude + thrust, body rates + thrust, or (in-process only, like PX4's
-  thrust-and-torque offboard) collective thrust + body moment straight to the mixer.
+- Offboard setpoints: trajectory (position, velocity or both, with optional acceleration feed-forward,
+  yaw or yaw rate: PX4's trajectory setpoint, tracked by the position and velocity loops), attitude +
+  thrust, body rates + thrust, or (in-process only, like PX4's thrust-and-torque offboard) collective
+  thrust + body moment straight to the mixer. Any kind counts as proof of life.
 - Controllers: position P -> velocity PID -> thrust vector (tilt-limited, thrust normalized with
   ``MPC_THR_HOVER``) -> attitude P on the quaternion error -> rate PID with gyroscopic feed-forward
   -> mixer (roll/pitch first, then thrust, then yaw) -> rotor speeds. Normalized thrust t maps to
@@ -115,6 +117,26 @@ VERTICAL_ACCEL_M_S2 = 2.0  # m/s^2, acceleration limit of the takeoff trajectory
 OFFBOARD_STREAM_MIN_AGE_S = 0.5  # s, a setpoint this recent means the stream is alive (>= 2 Hz)
 LAND_DETECT_TIME_S = 0.3  # s in contact before the vehicle counts as landed
 FORCE_DISARM_MAGIC = 21196.0
+#: Largest accepted |component| of a trajectory setpoint: position m, velocity m/s, acceleration m/s^2,
+#: yaw rate rad/s (larger values are refused as absurd, not clipped).
+TRAJECTORY_BOUNDS = (1.0e5, 100.0, 100.0, 20.0)
+
+
+@dataclass
+class TrajectorySetpoint:
+    """Offboard trajectory target (world ENU), like PX4's trajectory_setpoint; None = not set.
+
+    ``pos_w_m`` (m) and/or ``vel_w_m_s`` (m/s; with a position, a feed-forward added to the position
+    loop's output), ``acc_w_m_s2`` (m/s^2, feed-forward only), ``yaw_rad`` (ENU, from east,
+    counter-clockwise) and/or ``yaw_rate_rad_s`` (about world z, up). With neither yaw nor yaw rate the
+    heading is held; with a yaw rate only, the heading setpoint integrates it.
+    """
+
+    pos_w_m: np.ndarray | None = None
+    vel_w_m_s: np.ndarray | None = None
+    acc_w_m_s2: np.ndarray | None = None
+    yaw_rad: float | None = None
+    yaw_rate_rad_s: float | None = None
 
 
 @dataclass
@@ -202,7 +224,7 @@ class Autopilot:
         self.landed = True
         self.landed_state = LandedState.ON_GROUND
         self.home_pos_w_m = np.array(home_pos_w_m, dtype=float)
-        self.setpoint: AttitudeSetpoint | RateSetpoint | None = None
+        self.setpoint: TrajectorySetpoint | AttitudeSetpoint | RateSetpoint | WrenchSetpoint | None = None
         self.last_setpoint_t_s = -math.inf
         self.failsafe_count = 0
         self.event_count = 0
@@ -324,6 +346,7 @@ class Autopilot:
                 return CommandResult.DENIED
             self.mode = mode
             self._rate_int = [0.0, 0.0, 0.0]
+            self._enter_hold()  # the heading a trajectory setpoint without yaw keeps
         elif mode == "AUTO.TAKEOFF":
             return self.takeoff()
         elif mode == "AUTO.LAND":
@@ -339,6 +362,31 @@ class Autopilot:
         self._hold_pos = self._pos().copy()
         self._hold_yaw = self._yaw()
         self._vel_int = [0.0, 0.0, 0.0]
+
+    def set_trajectory_setpoint(
+        self, t_s: float, pos_w_m=None, vel_w_m_s=None, acc_w_m_s2=None,
+        yaw_rad: float | None = None, yaw_rate_rad_s: float | None = None,
+    ) -> bool:  # fmt: skip
+        """Offboard trajectory target (world ENU: m, m/s, m/s^2, rad, rad/s; None = not set). Needs a
+        position or a velocity (an acceleration alone is not flown). False (and ignored) if neither, or
+        if a given value is not finite or beyond ``TRAJECTORY_BOUNDS``."""
+        vecs = []
+        for v, bound in zip((pos_w_m, vel_w_m_s, acc_w_m_s2), TRAJECTORY_BOUNDS):
+            a = None if v is None else np.asarray(v, dtype=float).reshape(3)
+            if a is not None and not (np.all(np.isfinite(a)) and np.max(np.abs(a)) <= bound):
+                return False
+            vecs.append(a)
+        if vecs[0] is None and vecs[1] is None:
+            return False
+        for y, bound in ((yaw_rad, math.inf), (yaw_rate_rad_s, TRAJECTORY_BOUNDS[3])):
+            if y is not None and not (math.isfinite(y) and abs(y) <= bound):
+                return False
+        if self.mode == "OFFBOARD" and not isinstance(self.setpoint, TrajectorySetpoint):
+            self._enter_hold()  # from attitude / rate setpoints: keep the current heading, fresh integrators
+        yaw = None if yaw_rad is None else float(yaw_rad)
+        self.setpoint = TrajectorySetpoint(*vecs, yaw, None if yaw_rate_rad_s is None else float(yaw_rate_rad_s))
+        self.last_setpoint_t_s = float(t_s)
+        return True
 
     def set_attitude_setpoint(self, t_s: float, q_wb, thrust: float, yaw_rate_ff_rad_s: float = 0.0) -> bool:
         """Offboard attitude target (ENU/FLU). False (and ignored) if not finite or out of range."""
@@ -405,11 +453,12 @@ class Autopilot:
             elif self.landed and self.mode in ("POSCTL", "AUTO.LOITER", "AUTO.LAND"):
                 return self._idle()
             else:
-                q_sp, thrust = self._position_control(x, dt_s)
-                yaw_ff = 0.0
+                q_sp, thrust, yaw_ff = self._position_control(x, dt_s)
             rate_sp = self._attitude_control(q, q_sp, yaw_ff)
         if self.landed and thrust * self.af.max_thrust_n < 0.5 * self.af.weight_n:
             self._rate_int = [0.0, 0.0, 0.0]  # no integrator wind-up while sitting on the ground
+            if self.mode == "OFFBOARD":
+                self._vel_int = [0.0, 0.0, 0.0]  # e.g. a position setpoint on or below the ground
         moment = self._rate_control(omega, rate_sp, dt_s)
         self.last_thrust_sp = float(thrust)
         self.last_rate_sp = rate_sp
@@ -493,19 +542,42 @@ class Autopilot:
             self._sp_pos[2], self._sp_vel_z, dv = z_target, 0.0, 0.0
         return self._sp_pos[2], self._sp_vel_z, dv / dt_s if dt_s > 0 else 0.0
 
-    def _position_control(self, x: np.ndarray, dt_s: float) -> tuple[np.ndarray, float]:
-        """Position P -> velocity PID -> (attitude setpoint q_wb, normalized thrust), on the true state."""
+    def _position_control(self, x: np.ndarray, dt_s: float) -> tuple[np.ndarray, float, float]:
+        """Position P -> velocity PID -> (attitude setpoint q_wb, normalized thrust, world yaw-rate
+        feed-forward rad/s), on the true state. Targets: the hold / takeoff / land setpoints, or in
+        OFFBOARD a TrajectorySetpoint (position and velocity feed-forward, or velocity alone)."""
         p = self.params
         c = self.af.controller
         px, py, pz, _, _, _, _, vx, vy, vz = x[:10].tolist()
         tx, ty, tz = self._hold_pos.tolist()
-        ffz = acc_ffz = 0.0
-        if self.mode == "AUTO.TAKEOFF":
-            tz, ffz, acc_ffz = self._vertical_trajectory(self._hold_pos[2], p["MPC_TKO_SPEED"], dt_s)
-        elif self.mode == "AUTO.LAND":
-            tz, ffz = pz, -p["MPC_LAND_SPEED"]
+        ff = [0.0, 0.0, 0.0]  # velocity feed-forward, m/s
+        acc_ff = [0.0, 0.0, 0.0]  # acceleration feed-forward, m/s^2
         kp, kv, ki, kd = c.pos_p, c.vel_p, c.vel_i, c.vel_d
-        vsx, vsy, vsz = kp[0] * (tx - px), kp[1] * (ty - py), kp[2] * (tz - pz) + ffz
+        kp_xyz = list(kp)
+        yaw_ff = 0.0
+        sp = self.setpoint
+        if self.mode == "OFFBOARD" and isinstance(sp, TrajectorySetpoint):
+            if sp.pos_w_m is not None:
+                tx, ty, tz = sp.pos_w_m.tolist()
+            else:
+                kp_xyz = [0.0, 0.0, 0.0]  # velocity only: no position loop
+            if sp.vel_w_m_s is not None:
+                ff = sp.vel_w_m_s.tolist()
+            if sp.acc_w_m_s2 is not None:
+                acc_ff = sp.acc_w_m_s2.tolist()
+            if sp.yaw_rad is not None:
+                self._hold_yaw = sp.yaw_rad
+            elif sp.yaw_rate_rad_s is not None:
+                self._hold_yaw = _wrap(self._hold_yaw + sp.yaw_rate_rad_s * dt_s)
+            if sp.yaw_rate_rad_s is not None:
+                yaw_ff = sp.yaw_rate_rad_s
+        elif self.mode == "AUTO.TAKEOFF":
+            tz, ff[2], acc_ff[2] = self._vertical_trajectory(self._hold_pos[2], p["MPC_TKO_SPEED"], dt_s)
+        elif self.mode == "AUTO.LAND":
+            tz, ff[2] = pz, -p["MPC_LAND_SPEED"]
+        vsx = kp_xyz[0] * (tx - px) + ff[0]
+        vsy = kp_xyz[1] * (ty - py) + ff[1]
+        vsz = kp_xyz[2] * (tz - pz) + ff[2]
         vxy = math.hypot(vsx, vsy)
         if vxy > p["MPC_XY_VEL_MAX"]:
             vsx, vsy = vsx * p["MPC_XY_VEL_MAX"] / vxy, vsy * p["MPC_XY_VEL_MAX"] / vxy
@@ -519,7 +591,8 @@ class Autopilot:
         f = [kv[i] * err[i] + ki[i] * vi[i] - kd[i] * acc_meas[i] for i in range(3)]
         for i in range(3):
             vi[i] = min(max(vi[i] + err[i] * dt_s, -g), g)
-        f[2] = max(f[2] + g + acc_ffz, 0.1 * g)  # desired specific thrust, world
+        f[0], f[1] = f[0] + acc_ff[0], f[1] + acc_ff[1]
+        f[2] = max(f[2] + g + acc_ff[2], 0.1 * g)  # desired specific thrust, world
         fxy = math.hypot(f[0], f[1])
         max_xy = f[2] * math.tan(c.tilt_max_rad)
         if fxy > max_xy:  # tilt limit: keep the vertical part
@@ -532,7 +605,7 @@ class Autopilot:
         x_b = _cross(y_b, z_b)
         q_sp = _rot_to_quat(np.array([[x_b[0], y_b[0], z_b[0]], [x_b[1], y_b[1], z_b[1]], [x_b[2], y_b[2], z_b[2]]]))
         self.last_q_sp = q_sp
-        return q_sp, thrust
+        return q_sp, thrust, yaw_ff
 
     def _attitude_control(self, q: np.ndarray, q_sp: np.ndarray, yaw_rate_ff: float) -> tuple:
         """Body rate setpoint (FLU rad/s) from the quaternion error, with world yaw-rate feed-forward."""
@@ -591,6 +664,11 @@ class Autopilot:
         return np.array([math.sqrt(min(max(ui + k * yi, lo), hi) / kf) for ui, yi in zip(u, y)])
 
 
+def _wrap(a: float) -> float:
+    """Angle wrapped to [-pi, pi) rad."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
 def _cross(a, b) -> tuple:
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
@@ -608,6 +686,7 @@ __all__ = [
     "CommandResult",
     "LandedState",
     "RateSetpoint",
+    "TrajectorySetpoint",
     "WrenchSetpoint",
     "mode_from_main_sub",
     "px4_custom_mode",

@@ -24,7 +24,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--version", action="version", version=f"slot-sitl {__version__}")
     p.add_argument("--scenario", default="ellipse", help="bundled scenario name or YAML path [ellipse]; 'none' = empty")
-    p.add_argument("--airframe", default=None, help="airframe YAML path or bundled name [sitl/airframes/default.yaml]")
+    p.add_argument(
+        "--airframe", default=None,
+        help="airframe YAML path or bundled name: default, hover_plus10 (hovers at thrust 0.495) [default]",
+    )  # fmt: skip
     p.add_argument("--companion-port", type=int, default=14540, help="UDP port the companion listens on [14540]")
     p.add_argument("--gcs-port", type=int, default=14550, help="UDP port a ground station listens on [14550]; 0 = off")
     p.add_argument("--host", default="127.0.0.1", help="host of the companion and ground station [127.0.0.1]")

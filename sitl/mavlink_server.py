@@ -8,10 +8,31 @@ only here. What it does:
   REQUEST_AUTOPILOT_CAPABILITIES, DO_GIMBAL_MANAGER_CONFIGURE, DO_GIMBAL_MANAGER_PITCHYAW; anything
   else -> MAV_RESULT_UNSUPPORTED.
 - SET_ATTITUDE_TARGET, type_mask 7 (attitude + thrust), 3 (attitude + yaw-rate feed-forward) and 128
-  (body rates + thrust); other masks are ignored and counted.
+  (body rates + thrust); other masks are ignored and counted (``unsupported_setpoints``).
+- SET_POSITION_TARGET_LOCAL_NED with PX4's type masks: position, velocity, or both (velocity as
+  feed-forward), optional acceleration feed-forward, each with yaw and/or yaw rate (MAVSDK's
+  set_position_ned, set_velocity_ned, set_velocity_body, set_position_velocity_ned, ...). A group is used
+  only when none of its ignore bits is set (as PX4). Frames LOCAL_NED (the local frame below),
+  LOCAL_OFFSET_NED (relative to the vehicle) and BODY_NED / BODY_OFFSET_NED (relative to the vehicle,
+  turned by its heading). Acceleration alone, force (bit 512), unknown bits and other frames are ignored
+  and counted (``unsupported_setpoints``). Every setpoint kind is proof of life for OFFBOARD.
 - Telemetry per endpoint at rates settable with SET_MESSAGE_INTERVAL (``DEFAULT_RATES_HZ``).
-- TIMESYNC replies; the PARAM protocol with PX4's bytewise encoding (PARAM_SET echoes the value).
-- Gimbal protocol v2 as manager (compid 1) of a non-MAVLink device (gimbal_device_id 1).
+- TIMESYNC: a request (tc1 = 0) gets a reply with tc1 = the SITL's simulated time in ns and ts1 echoed.
+- The PARAM protocol with PX4's bytewise encoding (PARAM_SET echoes the value); MPC_THR_HOVER is the
+  airframe's hover thrust (``sitl/airframes/*.yaml``).
+- Gimbal protocol v2 as manager (compid 1) of a non-MAVLink device (gimbal_device_id 1):
+  GIMBAL_MANAGER_INFORMATION on REQUEST_MESSAGE, DO_GIMBAL_MANAGER_CONFIGURE per the MAVLink spec (ids
+  take control, 0 = nobody, -1 = unchanged, -2 = the sender, -3 = release if the sender is in control),
+  GIMBAL_MANAGER_STATUS with the controllers. While someone is in primary control only its setpoints
+  are obeyed; others' are ignored and counted (``gimbal_not_in_control``), DO_GIMBAL_MANAGER_PITCHYAW
+  gets DENIED.
+- Links: each UDP datagram is parsed on its own. A datagram from an address other than the endpoint's
+  remote is obeyed only if it holds nothing but valid MAVLink (CRC ok) from a plausible peer (not the
+  SITL's own sysid/compid, not sysid 0) and the remote has been silent for ``PEER_TIMEOUT_S`` (wall
+  clock); then that address becomes the remote. A udpout endpoint's configured address may always take
+  its link back, and a link whose remote went silent falls back to it. Everything else from a stranger
+  is dropped (``foreign_datagrams``). No MAVLink 2 signing (yet): when there is, only a correctly signed
+  message may move a link.
 Malformed bytes, messages for other systems, bad values and unsupported requests are ignored and
 counted in ``stats``; nothing a peer sends can raise out of ``service()``.
 
@@ -25,6 +46,7 @@ import logging
 import math
 import socket
 import struct
+import time
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -42,6 +64,7 @@ GIMBAL_DEVICE_ID = 1  # a non-MAVLink gimbal device behind the manager (ids 1-6)
 EARTH_RADIUS_M = 6378137.0
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)  # deg, deg, m AMSL (PX4 SITL's default home)
 PX4_FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF  # 1.15.0 release, PX4 encoding
+PEER_TIMEOUT_S = 3.0  # s (wall clock) of silence after which another address may take a link over
 
 #: Default telemetry rates per endpoint (Hz), like PX4's onboard MAVLink mode.
 DEFAULT_RATES_HZ = {
@@ -70,6 +93,13 @@ SENSORS = (
     | mav.MAV_SYS_STATUS_SENSOR_YAW_POSITION | mav.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
     | mav.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     | mav.MAV_SYS_STATUS_AHRS | mav.MAV_SYS_STATUS_SENSOR_BATTERY | mav.MAV_SYS_STATUS_PREARM_CHECK
+)  # fmt: skip
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK) and the frames flown
+_PT_POS, _PT_VEL, _PT_ACC = 0x007, 0x038, 0x1C0
+_PT_FORCE, _PT_YAW_IGNORE, _PT_YAW_RATE_IGNORE = 0x200, 0x400, 0x800
+_PT_FRAMES = (
+    mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_OFFSET_NED, mav.MAV_FRAME_BODY_NED, mav.MAV_FRAME_BODY_OFFSET_NED
 )  # fmt: skip
 
 # ---------------------------------------------------------------- frame conversion (NED/FRD <-> ENU/FLU)
@@ -138,8 +168,10 @@ def _text(s) -> str:
 class _Endpoint:
     """One UDP link with its own MAVLink parser, sequence numbers and message intervals.
 
-    ``udpout:HOST:PORT`` sends to HOST:PORT from ``local_port`` (0 = any) and switches its remote to
-    whoever writes to it (like PX4); ``udpin:HOST:PORT`` binds HOST:PORT and talks to its last sender.
+    ``udpout:HOST:PORT`` sends to HOST:PORT (its home) from ``local_port`` (0 = any); ``udpin:HOST:PORT``
+    binds HOST:PORT and has no remote until a peer writes. Who may become the remote (no stranger
+    redirects a link): see ``offer``. The SITL does not sign or check MAVLink 2 signatures; when it
+    does, only a correctly signed message may move a link.
     """
 
     def __init__(self, spec: str, sysid: int, compid: int, local_port: int = 0) -> None:
@@ -152,10 +184,13 @@ class _Endpoint:
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         if kind == "udpin":
             self.sock.bind((host, int(port)))
-            self.remote: tuple[str, int] | None = None
+            self.home: tuple[str, int] | None = None
         else:
             self.sock.bind(("0.0.0.0", local_port))
-            self.remote = (host, int(port))
+            self.home = (socket.gethostbyname(host), int(port))
+        self.remote = self.home
+        self.remote_heard_s = time.monotonic() if self.home else -math.inf  # the home counts as heard at start
+        self.peer_timeout_s = PEER_TIMEOUT_S
         self.sock.setblocking(False)
         self.mav = mav.MAVLink(self, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
@@ -175,7 +210,8 @@ class _Endpoint:
         except OSError:
             self.send_errors += 1
 
-    def receive(self) -> list[bytes]:
+    def receive(self) -> list[tuple[bytes, tuple[str, int]]]:
+        """The datagrams waiting, with their senders' addresses (nothing is decided here)."""
         out = []
         while True:
             try:
@@ -184,8 +220,41 @@ class _Endpoint:
                 return out
             except OSError:  # e.g. ICMP port unreachable from a peer that is not there yet
                 return out
-            self.remote = addr
-            out.append(data)
+            out.append((data, addr))
+
+    def remote_alive(self, now_s: float) -> bool:
+        return self.remote is not None and now_s - self.remote_heard_s <= self.peer_timeout_s
+
+    def offer(self, addr: tuple[str, int], now_s: float) -> bool:
+        """A datagram from ``addr`` that holds only valid MAVLink (CRC ok, nothing truncated) from a
+        plausible peer (not the SITL's own sysid/compid, not sysid 0): is ``addr`` the remote now?
+
+        The remote keeps the link while it is alive (valid MAVLink from it within ``peer_timeout_s``
+        s, wall clock; the home counts as heard at start). Another address takes over only from a silent
+        remote, except the home, which may always take its link back. Garbage never counts."""
+        if addr == self.remote:
+            self.remote_heard_s = now_s
+            return True
+        if addr == self.home or not self.remote_alive(now_s):
+            self.remote, self.remote_heard_s = addr, now_s
+            return True
+        return False
+
+    def fall_back(self, now_s: float) -> bool:
+        """A udpout link whose remote moved away from home and then went silent returns home."""
+        if self.home is None or self.remote == self.home or self.remote_alive(now_s):
+            return False
+        self.remote, self.remote_heard_s = self.home, now_s
+        return True
+
+    def reset_parser(self) -> None:
+        """Forget partial bytes: a MAVLink packet never spans UDP datagrams, so a stranger's truncated
+        packet cannot swallow the next sender's bytes."""
+        m = self.mav
+        m.buf, m.buf_index, m.expected_length, m.have_prefix_error = bytearray(), 0, mav.HEADER_LEN_V1 + 2, False
+
+    def pending_bytes(self) -> int:
+        return len(self.mav.buf) - self.mav.buf_index
 
     def close(self) -> None:
         self.sock.close()
@@ -266,6 +335,7 @@ class MavlinkServer:
             "COMMAND_LONG": self._on_command,
             "COMMAND_INT": self._on_command,
             "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target_local_ned,
             "PARAM_REQUEST_LIST": self._on_param_request_list,
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
@@ -281,8 +351,10 @@ class MavlinkServer:
     def service(self) -> None:
         """Handle everything received, then send the telemetry that is due."""
         for ep in self.endpoints:
-            for data in ep.receive():
-                self._handle_bytes(ep, data)
+            for data, addr in ep.receive():
+                self._handle_bytes(ep, data, addr)
+            if ep.fall_back(time.monotonic()):
+                self.stats.bump("remote_switches")
         self._send_events()
         t = self.v.t_s
         for ep in self.endpoints:
@@ -298,18 +370,41 @@ class MavlinkServer:
         for ep in self.endpoints:
             ep.close()
 
-    def _handle_bytes(self, ep: _Endpoint, data: bytes) -> None:
+    def _handle_bytes(self, ep: _Endpoint, data: bytes, addr: tuple[str, int] | None = None) -> None:
+        """Parse one datagram on its own. Messages claiming the SITL's own sysid/compid (or sysid 0) are
+        dropped; a datagram from an address other than the remote is handled only if the endpoint's
+        ``offer`` makes that address the remote (otherwise dropped as ``foreign_datagrams``)."""
         self.stats.bump("datagrams")
+        ep.reset_parser()
         try:
-            msgs = ep.mav.parse_buffer(data) or []
+            parsed = ep.mav.parse_buffer(data) or []
         except Exception:  # pymavlink raises on some garbage even in robust mode
+            parsed, clean = [], False
             self.stats.bump("malformed")
-            return
+        else:
+            clean = ep.pending_bytes() == 0
+            if not clean:
+                self.stats.bump("malformed")  # truncated
+        msgs = []
+        for msg in parsed:
+            if msg.get_type() == "BAD_DATA":
+                self.stats.bump("malformed")
+                clean = False
+            elif (msg.get_srcSystem(), msg.get_srcComponent()) == (self.sysid, self.compid) or not msg.get_srcSystem():
+                self.stats.bump("own_or_zero_id")  # a loop, or a second "us": never obeyed
+                clean = False
+            else:
+                msgs.append(msg)
+        ep.reset_parser()
+        if addr is not None and addr != ep.remote:
+            if not (clean and msgs) or not ep.offer(addr, time.monotonic()):
+                self.stats.bump("foreign_datagrams")
+                return
+            self.stats.bump("remote_switches")
+        elif addr is not None and msgs:
+            ep.offer(addr, time.monotonic())  # the remote is alive
         for msg in msgs:
             name = msg.get_type()
-            if name == "BAD_DATA":
-                self.stats.bump("malformed")
-                continue
             self.stats.bump("messages")
             handler = self._handlers.get(name)
             if handler is None:
@@ -447,6 +542,7 @@ class MavlinkServer:
         caps = (
             mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
             | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | mav.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+            | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
             | mav.MAV_PROTOCOL_CAPABILITY_COMPONENT_IMPLEMENTS_GIMBAL_MANAGER
         )  # fmt: skip
         return mav.MAVLink_autopilot_version_message(
@@ -516,8 +612,10 @@ class MavlinkServer:
         )
 
     def _gimbal_allowed(self, sysid: int, compid: int) -> bool:
+        """Anyone while nobody is in primary control, else the primary controller only (as PX4's gimbal
+        manager: the secondary controller is reported, not obeyed)."""
         gc = self.gimbal_control
-        if gc.primary == (0, 0) or (sysid, compid) in (gc.primary, gc.secondary):
+        if gc.primary in ((0, 0), (sysid, compid)):
             return True
         self.stats.bump("gimbal_not_in_control")
         return False
@@ -664,6 +762,10 @@ class MavlinkServer:
         return CommandResult.UNSUPPORTED
 
     def _gimbal_configure(self, msg, p: list[float]) -> int:
+        """MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE: params 1/2 the primary, 3/4 the secondary controller's
+        sysid/compid, per the MAVLink spec: an id pair takes control (anyone may take it over), 0 = no one
+        in control, -1 = leave unchanged, -2 = the sender itself, -3 = release if the sender is in
+        control (else unchanged); param7 the gimbal device id (0 = all)."""
         if not self._gimbal_device_ok(p[6] if math.isfinite(p[6]) else 0.0):
             return CommandResult.DENIED
         sender = (msg.get_srcSystem(), msg.get_srcComponent())
@@ -709,6 +811,42 @@ class MavlinkServer:
             w = flu_to_frd([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate])
             ok = ap.set_rate_setpoint(t, w, float(msg.thrust))
         if not ok:
+            self.stats.bump("bad_values")
+
+    def _on_set_position_target_local_ned(self, ep: _Endpoint, msg) -> None:
+        """PX4's reading of the type mask: a group (position, velocity, acceleration) is used only when
+        none of its three ignore bits is set; yaw and yaw rate each by their own bit (a NaN yaw = hold).
+        Needs a position or a velocity; acceleration is a feed-forward (force, bit 512, unsupported)."""
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        mask = int(msg.type_mask)
+        use_pos, use_vel, use_acc = (not mask & bits for bits in (_PT_POS, _PT_VEL, _PT_ACC))
+        frame = int(msg.coordinate_frame)
+        if mask & ~0xFFF or (use_acc and mask & _PT_FORCE) or not (use_pos or use_vel) or frame not in _PT_FRAMES:
+            self.stats.bump("unsupported_setpoints")
+            return
+        _, _, heading_ned = matrix_to_euler_zyx(quat_to_rot(self._q_ned_frd()))
+        c, s = math.cos(heading_ned), math.sin(heading_ned)
+        body = frame in (mav.MAV_FRAME_BODY_NED, mav.MAV_FRAME_BODY_OFFSET_NED)
+
+        def ned(v) -> np.ndarray:  # a NED vector of this frame -> world ENU (body frames: turned by the heading)
+            v = np.array(v, dtype=float)
+            if body:
+                v = np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+            return enu_to_ned(v)
+
+        pos = vel = acc = None
+        if use_pos:
+            pos = ned((msg.x, msg.y, msg.z))
+            if frame != mav.MAV_FRAME_LOCAL_NED:  # offset and body frames: relative to the vehicle
+                pos = pos + self.v.x[0:3]
+        if use_vel:
+            vel = ned((msg.vx, msg.vy, msg.vz))
+        if use_acc:
+            acc = ned((msg.afx, msg.afy, msg.afz))
+        yaw = None if mask & _PT_YAW_IGNORE or math.isnan(msg.yaw) else _wrap_pi(math.pi / 2 - msg.yaw)
+        yaw_rate = None if mask & _PT_YAW_RATE_IGNORE else -float(msg.yaw_rate)  # NED (down) -> ENU (up)
+        if not self.v.autopilot.set_trajectory_setpoint(self.v.t_s, pos, vel, acc, yaw, yaw_rate):
             self.stats.bump("bad_values")
 
     # ------------------------------------------------------------------ parameters / timesync

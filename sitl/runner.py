@@ -45,7 +45,7 @@ class RunnerOptions:
     """Everything the runner needs; defaults are PX4 SITL's ports and real time."""
 
     scenario: str | None = "ellipse"  # bundled name or file path; None = no world, object or camera
-    airframe: str | None = None  # airframe YAML path or bundled name; None = sitl/airframes/default.yaml
+    airframe: str | None = None  # airframe YAML path or bundled name (sitl/airframes/<name>.yaml); None = default
     endpoints: tuple[str, ...] = DEFAULT_ENDPOINTS
     speed: float = 1.0  # simulated seconds per wall-clock second
     duration_s: float | None = None  # None = the scenario's duration (or until stopped without a scenario)

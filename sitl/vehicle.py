@@ -163,6 +163,14 @@ class SimVehicle:
         """One of ``autopilot.MODES``: POSCTL, OFFBOARD, AUTO.TAKEOFF, AUTO.LOITER, AUTO.LAND."""
         return self.autopilot.set_mode(mode)
 
+    def set_trajectory_target(
+        self, pos_w_m=None, vel_w_m_s=None, acc_w_m_s2=None,
+        yaw_rad: float | None = None, yaw_rate_rad_s: float | None = None,
+    ) -> bool:  # fmt: skip
+        """Offboard trajectory setpoint in world ENU (m, m/s, m/s^2; yaw rad from east, yaw rate rad/s
+        about +z; None = not set), tracked by the position and velocity loops. False if rejected."""
+        return self.autopilot.set_trajectory_setpoint(self.t_s, pos_w_m, vel_w_m_s, acc_w_m_s2, yaw_rad, yaw_rate_rad_s)
+
     def set_attitude_target(self, q_wb, thrust: float, yaw_rate_ff_rad_s: float = 0.0) -> bool:
         """Offboard attitude setpoint: q_wb (ENU/FLU, w x y z) + normalized thrust 0..1 (collective thrust
         = thrust * max_thrust_n, max_thrust_n = m g / hover_thrust). False if rejected as invalid."""

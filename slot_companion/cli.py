@@ -90,13 +90,19 @@ def _run_args(parser: argparse.ArgumentParser) -> None:
         "--camera", default="sitl://127.0.0.1:5600", metavar="URL",
         help="frame source: sitl://HOST:PORT, sitl+unix:///path, device:N, folder:///path, a stream URL, or none",
     )  # fmt: skip
-    parser.add_argument("--duration", type=float, default=60.0, help="s in OFFBOARD before landing; 0 = until stopped")
+    parser.add_argument(
+        "--start-mode", choices=("pilot", "auto"), default=None,
+        help="pilot: fly only after the pilot armed, took off and selected OFFBOARD; auto: arm, take off, "
+             "track and land by itself (SITL and tests only) [runtime.start_mode: pilot]",
+    )  # fmt: skip
+    parser.add_argument("--duration", type=float, default=60.0,
+                        help="auto: s in OFFBOARD before landing; 0 = until stopped (pilot: until stopped)")
     parser.add_argument("--log-dir", default=None, help="flight-log directory [runtime.log_dir]")
     parser.add_argument("--seed", type=int, default=0, help="seed of the planners' random sampling")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .runtime.daemon import run_command
+    from .runtime.service import run_command
 
     return run_command(config_from_args(args), args)
 
@@ -129,7 +135,7 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
         cmd_bench,
     ),
     "run": (
-        "the companion service: connect to the autopilot, fly the mission (what systemd runs)",
+        "the companion service (what systemd runs): in pilot mode, track once the pilot selects OFFBOARD",
         _run_args,
         cmd_run,
     ),

@@ -21,9 +21,10 @@ from sitl.runner import RunnerOptions, start_in_thread
 from slot_companion.config import load_config
 from slot_companion.geometry import euler_to_quat, quat_to_euler
 from slot_companion.mavlink.link import MavlinkLink
-from slot_companion.runtime import daemon as daemon_mod
-from slot_companion.runtime.daemon import CompanionDaemon, Mission, SystemdNotifier
+from slot_companion.runtime import mission as mission_mod
+from slot_companion.runtime.daemon import CompanionDaemon, SystemdNotifier
 from slot_companion.runtime.flight_log import FlightLog, read_flight_log
+from slot_companion.runtime.mission import Mission
 from slot_companion.runtime.pipeline import CycleOutputs, Setpoint
 
 
@@ -60,14 +61,17 @@ async def test_setpoint_stream_keeps_rate_while_pipeline_blocks():
     cfg = load_config([])
     pipeline = FakePipeline(cfg, block_s=0.05, nan_every=3)
     async with linked() as (link, peer):
-        d = CompanionDaemon(cfg, pipeline, link)
-        control = asyncio.create_task(d._control_task())
-        stream = asyncio.create_task(d._setpoint_task())
+        peer.heartbeat()  # the autopilot says OFFBOARD: tracking setpoints may go out
+        await asyncio.sleep(0.05)
+        d = CompanionDaemon(cfg, pipeline, link, start_mode="auto")
+        d.streamer.set_state("track")
+        d.streamer.gimbal_owned = True  # as after DO_GIMBAL_MANAGER_CONFIGURE
+        control = asyncio.create_task(d.control.run())
+        stream = asyncio.create_task(d.streamer.run())
         for _ in range(200):
-            if d._encoded is not None:
+            if d.streamer.encoded is not None:
                 break
             await asyncio.sleep(0.01)
-        d.streaming = True
         await asyncio.sleep(0.3)
         n0, t0 = len(peer.of_type("SET_ATTITUDE_TARGET")), time.monotonic()
         await asyncio.sleep(1.5)
@@ -108,7 +112,8 @@ def _drain(sock) -> list[str]:
 
 
 async def _fly_with_fault(tmp_path, fault: str):
-    cfg = load_config([], ["runtime.flight_altitude_m=1.0", "failsafe.heartbeat_timeout_s=1.0"])
+    cfg = load_config([], ["runtime.flight_altitude_m=1.0", "failsafe.heartbeat_timeout_s=1.0",
+                           f"runtime.state_dir={tmp_path}"])  # fmt: skip
     link = await MavlinkLink("udpin:127.0.0.1:0").start()
     runner, thread, stop = start_in_thread(RunnerOptions(
         scenario=None, endpoints=(f"udpout:127.0.0.1:{link.local_address[1]}",), camera=False))  # fmt: skip
@@ -118,7 +123,7 @@ async def _fly_with_fault(tmp_path, fault: str):
     pipeline = FakePipeline(cfg)
     flight_log = FlightLog(tmp_path, cfg)
     d = CompanionDaemon(cfg, pipeline, link, flight_log=flight_log, mission=Mission(duration_s=20.0),
-                        notifier=notifier)  # fmt: skip
+                        notifier=notifier, start_mode="auto")  # fmt: skip
     try:
         task = asyncio.create_task(d.run())
         t0 = time.monotonic()
@@ -155,16 +160,17 @@ async def _fly_with_fault(tmp_path, fault: str):
 @pytest.mark.parametrize(
     "fault, status, reason",
     [
-        ("pipeline_crash", "failsafe", "pipeline errors in a row"),
-        ("state_stale", "failsafe", "vehicle state stale"),
-        ("heartbeat_lost", "failsafe", ""),  # seen first as stale state (0.5 s) or a lost heartbeat (1 s)
-        ("stop", "stopped", "SIGTERM"),
+        ("pipeline_crash", "failsafe", ("pipeline errors in a row",)),
+        ("state_stale", "failsafe", ("vehicle state stale",)),
+        # seen first as stale state (0.5 s) or a lost heartbeat (1 s)
+        ("heartbeat_lost", "failsafe", ("vehicle state stale", "autopilot heartbeat lost")),
+        ("stop", "stopped", ("SIGTERM",)),
     ],
 )
 async def test_mission_failsafes(tmp_path, monkeypatch, fault, status, reason):
-    monkeypatch.setattr(daemon_mod, "FAILSAFE_HOLD_S", 0.5)
+    monkeypatch.setattr(mission_mod, "FAILSAFE_HOLD_S", 0.5)
     d, result, runner, log_path, notes = await _fly_with_fault(tmp_path, fault)
-    assert result.status == status and reason in result.reason, (result.status, result.reason)
+    assert result.status == status and any(r in result.reason for r in reason), (result.status, result.reason)
     for event in ("autopilot", "gimbal_control", "armed", "takeoff_complete", "phase_offboard"):
         assert event in result.timings
     ap = runner.vehicle.autopilot
@@ -173,8 +179,9 @@ async def test_mission_failsafes(tmp_path, monkeypatch, fault, status, reason):
         if status == "failsafe":
             assert result.timings["hold"] < result.timings["phase_landing"]
         assert ap.failsafe_count == 0  # PX4's own offboard-loss failsafe never had to act
-    else:  # the autopilot is gone: nothing to command
-        assert "disarmed" not in result.timings and "land_failed" in result.timings
+    else:  # the autopilot is gone: nothing is commanded over a link nobody answers (no LAND, no disarm)
+        assert "disarmed" not in result.timings and "phase_landing" not in result.timings, result.timings
+        assert "failsafe_handed_over" in result.timings or "link_lost" in result.timings, result.timings
     # the flight log is complete (header, cycles, events, summary) even after a crash inside the pipeline
     header, records = read_flight_log(log_path)
     records = list(records)
@@ -192,11 +199,11 @@ async def test_mission_failsafes(tmp_path, monkeypatch, fault, status, reason):
 
 @pytest.mark.asyncio
 async def test_no_autopilot_is_an_error_not_a_crash(tmp_path):
-    cfg = load_config([], ["mavlink.connect_timeout_s=0.3"])
+    cfg = load_config([], ["mavlink.connect_timeout_s=0.3", f"runtime.state_dir={tmp_path}"])
     link = await MavlinkLink("udpin:127.0.0.1:0").start()
     try:
         with FlightLog(tmp_path, cfg) as fl:
-            result = await CompanionDaemon(cfg, FakePipeline(cfg), link, flight_log=fl).run()
+            result = await CompanionDaemon(cfg, FakePipeline(cfg), link, flight_log=fl, start_mode="auto").run()
     finally:
         await link.close()
     assert result.status == "error" and "no autopilot heartbeat" in result.reason
@@ -208,7 +215,7 @@ async def test_no_autopilot_is_an_error_not_a_crash(tmp_path):
 def test_run_and_fly_commands_reject_bad_input(capsys):
     from slot_companion.cli import main
 
-    assert main(["run", "--url", "serial:/dev/ttyS0:921600"]) == 2
+    assert main(["run", "--url", "pigeon:/dev/ttyS0:921600"]) == 2
     assert "unsupported MAVLink URL" in capsys.readouterr().err
     assert main(["run", "--set", "mavlink.signing_key_hex=abc"]) == 2
     assert "64 hex digits" in capsys.readouterr().err
@@ -235,7 +242,7 @@ def test_vision_state_source_forwards_each_new_vo_estimate_once():
 
     cfg = load_config([], ["runtime.state_source=vision"])
     pipeline = SimpleNamespace(vo_estimate=None)
-    d = CompanionDaemon(cfg, pipeline, SimpleNamespace())
+    d = CompanionDaemon(cfg, pipeline, SimpleNamespace()).control
     n_g = cfg.gimbal.n_g
     state = VehicleState(1.0, np.array([1.0, 2.0, 1.5]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3),
                          np.full(n_g, 0.3), np.zeros(n_g))  # fmt: skip
@@ -257,12 +264,12 @@ def test_vision_state_source_forwards_each_new_vo_estimate_once():
     pipeline.vo_estimate = vo(1.0, p=(np.nan, 0.0, 1.0))
     assert d._vision_messages(inputs) == () and d.counters.vision_rejected == 1
     autopilot_cfg = load_config([])
-    assert CompanionDaemon(autopilot_cfg, SimpleNamespace(vo_estimate=vo(1.1)), SimpleNamespace())._vision_messages(
-        inputs) == ()  # state_source: autopilot forwards nothing
+    assert CompanionDaemon(autopilot_cfg, SimpleNamespace(vo_estimate=vo(1.1)), SimpleNamespace()).control.\
+        _vision_messages(inputs) == ()  # state_source: autopilot forwards nothing
 
 
 def test_takeoff_altitude_is_relative_to_a_known_home_even_at_sea_level():
-    from slot_companion.runtime.daemon import takeoff_altitude_amsl_m
+    from slot_companion.runtime.mission import takeoff_altitude_amsl_m
 
     assert takeoff_altitude_amsl_m(0.0, 1.5) == 1.5  # a home at 0 m AMSL is known (was sent as NaN)
     assert takeoff_altitude_amsl_m(488.0, 1.5) == 489.5
@@ -272,7 +279,7 @@ def test_takeoff_altitude_is_relative_to_a_known_home_even_at_sea_level():
 def test_autopilot_stamps_map_through_timesync_never_into_the_future():
     from types import SimpleNamespace
 
-    from slot_companion.runtime.daemon import autopilot_time_to_local
+    from slot_companion.runtime.telemetry import autopilot_time_to_local
 
     synced = SimpleNamespace(to_local_time=lambda t: t - 100.0)  # autopilot clock 100 s ahead of ours
     assert autopilot_time_to_local(synced, 110.0, 10.2, max_early_s=0.5) == pytest.approx(10.0)

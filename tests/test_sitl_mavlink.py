@@ -232,10 +232,22 @@ def test_param_protocol(sitl):
 
 
 def test_timesync(sitl):
-    _, (a, _) = sitl
-    a.mav.timesync_send(0, 123456789)
-    ts = a.wait("TIMESYNC", lambda m: m.ts1 == 123456789)
-    assert ts.tc1 > 0
+    """MAVLink TIMESYNC: a request has tc1 = 0 and ts1 = the requester's time (ns); the reply keeps ts1
+    (so the requester can match it and measure the round trip) and puts the responder's time, the SITL's
+    simulated clock in ns, in tc1. A message with tc1 != 0 is a reply: not answered."""
+    runner, (a, _) = sitl
+    v = runner.vehicle
+    for ts1 in (123456789, 987654321012):
+        a.mav.timesync_send(0, ts1)
+        t_before = v.t_s
+        ts = a.wait("TIMESYNC", lambda m, ts1=ts1: m.ts1 == ts1)
+        t_after = v.t_s
+        assert ts.ts1 == ts1  # echoed unchanged
+        assert t_before - 0.05 <= ts.tc1 * 1e-9 <= t_after + 0.01  # the SITL's clock when it answered
+        assert ts.get_srcSystem() == 1 and ts.get_srcComponent() == 1
+    a.mav.timesync_send(5_000_000_000, 42)  # a reply from the peer: no answer
+    with pytest.raises(AssertionError):
+        a.wait("TIMESYNC", lambda m: m.ts1 == 42, timeout=0.5)
 
 
 def test_malformed_and_out_of_range_input_is_ignored_and_counted(sitl):
@@ -287,6 +299,53 @@ def test_gimbal_manager_control_and_setpoints(sitl):
     a.mav.gimbal_manager_set_attitude_send(1, 1, 0, 0, [math.nan] * 4, 0.0, 0.3, 0.0)  # pitch up at 0.3 rad/s
     a.pump(0.3)
     assert g.rate_mode[0] and g.rate_target_rad_s[0] == pytest.approx(-0.3)
+
+
+def _status(peer, primary):
+    return peer.wait(
+        "GIMBAL_MANAGER_STATUS", lambda m: (m.primary_control_sysid, m.primary_control_compid) == primary, fresh=True
+    )
+
+
+def test_gimbal_control_is_taken_over_by_another_controller_and_released(sitl):
+    """Gimbal protocol v2 ownership: a second controller (a ground station on the other endpoint) takes
+    the gimbal; the old one's setpoints are then ignored and counted; -3 releases (only the one in control)."""
+    runner, (a, b) = sitl  # a: 245/190 (e.g. MAVSDK), b: 246/191 (another controller)
+    g, stats = runner.vehicle.gimbal, runner.mavlink.stats
+    a.command(mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, 245, 190, 245, 190, 0, 0, 0)  # as MAVSDK's take_control
+    assert a.ack(mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE) == mav.MAV_RESULT_ACCEPTED
+    _status(b, (245, 190))  # every endpoint sees who is in control
+    b.command(mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, -2, -2, -1, -1, 0, 0, 0)  # -2: "set itself in control"
+    assert b.ack(mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE) == mav.MAV_RESULT_ACCEPTED
+    st = _status(a, (246, 191))
+    assert (st.secondary_control_sysid, st.secondary_control_compid) == (245, 190)  # -1: left unchanged
+    b.mav.gimbal_manager_set_pitchyaw_send(1, 1, 0, 0, -0.4, math.nan, math.nan, math.nan)
+    b.pump(0.2)
+    assert g.angle_target_rad[0] == pytest.approx(0.4)
+    n0 = stats["gimbal_not_in_control"]
+    a.mav.gimbal_manager_set_pitchyaw_send(1, 1, 0, 0, -0.1, math.nan, math.nan, math.nan)  # secondary: not obeyed
+    q = list(matrix_to_quat(euler_zyx(0.0, -0.2, 0.0)))
+    a.mav.gimbal_manager_set_attitude_send(1, 1, 0, 0, q, math.nan, math.nan, math.nan)
+    a.command(mav.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW, -10.0, 0.0)
+    assert a.ack(mav.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW) == mav.MAV_RESULT_DENIED
+    assert g.angle_target_rad[0] == pytest.approx(0.4) and stats["gimbal_not_in_control"] == n0 + 3
+    a.command(mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, -3, -3, -1, -1, 0, 0, 0)  # a is not in control: no-op
+    assert a.ack(mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE) == mav.MAV_RESULT_ACCEPTED
+    _status(a, (246, 191))
+    b.command(mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, -3, -3, 0, 0, 0, 0, 0)  # b releases; nobody secondary
+    assert b.ack(mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE) == mav.MAV_RESULT_ACCEPTED
+    st = _status(a, (0, 0))
+    assert (st.secondary_control_sysid, st.secondary_control_compid) == (0, 0)
+    a.mav.gimbal_manager_set_pitchyaw_send(1, 1, 0, 0, -0.1, math.nan, math.nan, math.nan)  # nobody in control
+    a.pump(0.2)
+    assert g.angle_target_rad[0] == pytest.approx(0.1)
+    a.command(mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, 245, 190, -1, -1, 0, 0, 0)
+    a.ack(mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE)
+    _status(b, (245, 190))
+    a.command(mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, 0, 0, -1, -1, 0, 0, 0)  # 0: no one in control
+    a.ack(mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE)
+    _status(b, (0, 0))
+    assert stats["gimbal_not_in_control"] == n0 + 3 and stats["handler_errors"] == 0
 
 
 def _level_q_ned(runner):

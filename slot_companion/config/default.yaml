@@ -156,6 +156,11 @@ runtime:
   setpoint_type: attitude         # attitude (type_mask 7) | body_rate (type_mask 128) [chosen: hand-set]
   flight_altitude_m: 1.5          # m, takeoff and initial altitude [chosen: hand-set]
   log_dir: logs                   # flight logs, relative to the working directory [chosen: interface]
+  start_mode: pilot               # pilot: fly only once the pilot armed, took off and selected OFFBOARD; auto: arm,
+                                  # take off, OFFBOARD, land by itself (SITL and tests only) [chosen: safety]
+  state_dir: .slot-companion      # flight markers (refuse to re-arm a vehicle flown since boot) [chosen: interface]
+  solve_time_s: 0.004             # s, expected solve time added to the state's age when predicting it forward
+                                  # [measured here: bench cycle median 3.7 ms]
 
 mavlink:
   url: "udpin:0.0.0.0:14540"      # pymavlink connection string; PX4 SITL's offboard port [chosen: interface]
@@ -167,7 +172,9 @@ mavlink:
   setpoint_rate_hz: 100.0         # Hz [paper: the 100 Hz control loop]
   gimbal_device_id: 0             # 0 = all gimbal devices of the manager [chosen: interface]
   connect_timeout_s: 10.0         # s [chosen: hand-set]
-  signing_key_hex: ""             # 64 hex digits to sign MAVLink 2 frames, "" = unsigned [chosen: interface]
+  signing_key_file: ""            # file of the 64-hex-digit signing key, mode 0600; "" = unsigned [chosen: interface]
+  signing_timestamp_file: ""      # persisted signing timestamp; "" = signing_key_file + ".timestamp" [chosen: interface]
+  tlog: true                      # write a MAVLink telemetry log (.tlog) into the log directory [chosen: interface]
 
 failsafe:
   heartbeat_timeout_s: 3.0        # s without an autopilot heartbeat [chosen: as MAVSDK, 3 s]
@@ -177,3 +184,15 @@ failsafe:
   max_tilt_rad: 0.7               # rad, setpoints beyond are clipped [chosen: vehicle class]
   min_altitude_m: 0.5             # m above home [chosen: hand-set]
   geofence_radius_m: 20.0         # m around home [chosen: hand-set]
+  max_offboard_loss_timeout_s: 1.0  # s, offboard refused if the autopilot's COM_OF_LOSS_T is longer
+                                  # [chosen: PX4's default 1 s]
+  offboard_loss_actions: [0, 1, 4, 5]   # COM_OBL_RC_ACT values accepted: 0 position, 1 altitude, 4 land,
+                                  # 5 hold; 2 stabilized, 3 return, 6 terminate, 7 disarm refused [chosen: safety]
+
+hover_thrust:                     # online estimator, seeded by the autopilot's MPC_THR_HOVER
+  band: 0.2                       # estimate clamped to seed * (1 +- band) [chosen: a 20 % error is a mis-set airframe]
+  initial_std: 0.05               # normalized thrust, std of the seed [chosen: PX4's estimator uses 0.05]
+  process_std_per_s: 0.01         # normalized thrust / sqrt(s), random walk (battery sag) [chosen: hand-set]
+  accel_noise_std_m_s2: 1.0       # m/s^2, vertical-acceleration measurement noise [chosen: hand-set]
+  max_accel_m_s2: 2.0             # m/s^2, frozen above this vertical acceleration [chosen: hand-set]
+  min_height_m: 0.3               # m above home: frozen below (on the ground, in ground effect) [chosen: hand-set]

@@ -259,6 +259,9 @@ class RuntimeConfig(_Section):
     setpoint_type: Literal["attitude", "body_rate"]
     flight_altitude_m: Pos
     log_dir: str
+    start_mode: Literal["pilot", "auto"]
+    state_dir: str
+    solve_time_s: NonNeg
 
     @model_validator(mode="after")
     def _check(self) -> RuntimeConfig:
@@ -281,7 +284,22 @@ class MavlinkConfig(_Section):
     setpoint_rate_hz: Pos
     gimbal_device_id: Annotated[int, Field(ge=0, le=255)]
     connect_timeout_s: Pos
-    signing_key_hex: str
+    signing_key_file: str  # path of the 64-hex-digit key, mode 0600; "" = unsigned. Never the key itself
+    signing_timestamp_file: str  # path of the persisted signing timestamp; "" = signing_key_file + ".timestamp"
+    tlog: bool  # write a MAVLink telemetry log (.tlog) beside the flight log
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_inline_key(cls, data):
+        if isinstance(data, dict) and "signing_key_hex" in data:
+            raise ValueError("signing_key_hex is no longer read: put the key (64 hex digits) in a file "
+                             "readable by its owner only (chmod 600) and name it in mavlink.signing_key_file")
+        path = data.get("signing_key_file") if isinstance(data, dict) else None
+        path = path.strip() if isinstance(path, str) else ""
+        if len(path) >= 32 and all(c in "0123456789abcdefABCDEF" for c in path):
+            raise ValueError("signing_key_file looks like a key, not a path: keep the key in a file (chmod 600) "
+                             "and name the file here, so the key never reaches a log")
+        return data
 
 
 class FailsafeConfig(_Section):
@@ -294,6 +312,19 @@ class FailsafeConfig(_Section):
     max_tilt_rad: Annotated[float, Field(gt=0.0, lt=math.pi / 2)]
     min_altitude_m: NonNeg
     geofence_radius_m: Pos
+    max_offboard_loss_timeout_s: Pos
+    offboard_loss_actions: tuple[Annotated[int, Field(ge=0, le=7)], ...] = Field(min_length=1)
+
+
+class HoverThrustConfig(_Section):
+    """Online hover-thrust estimator (as PX4's mc_hover_thrust_estimator), seeded by MPC_THR_HOVER."""
+
+    band: Annotated[float, Field(gt=0.0, lt=1.0)]
+    initial_std: Pos
+    process_std_per_s: Pos
+    accel_noise_std_m_s2: Pos
+    max_accel_m_s2: Pos
+    min_height_m: NonNeg
 
 
 class Config(_Section):
@@ -312,6 +343,7 @@ class Config(_Section):
     runtime: RuntimeConfig
     mavlink: MavlinkConfig
     failsafe: FailsafeConfig
+    hover_thrust: HoverThrustConfig
 
     @model_validator(mode="after")
     def _check(self) -> Config:

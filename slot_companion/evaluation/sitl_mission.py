@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from ..mavlink.link import LinkError
-from ..runtime.daemon import Mission, MissionResult, serve
 from ..runtime.flight_log import read_flight_log
+from ..runtime.mission import Mission, MissionResult
+from ..runtime.service import serve
 from ..timing import timing_summary
 
 SITL_START_TIMEOUT_S = 20.0
@@ -47,9 +48,10 @@ def _sitl_pythonpath() -> str:
 
 
 def start_sitl(scenario: str, companion_port: int, camera_port: int, gt_log: Path, duration_s: float,
-               seed: int | None, stderr_path: Path) -> subprocess.Popen:  # fmt: skip
+               seed: int | None, stderr_path: Path, gcs_port: int = 0) -> subprocess.Popen:  # fmt: skip
+    """The bundled SITL as a subprocess on loopback (``gcs_port`` 0: no ground-station endpoint)."""
     cmd = [sys.executable, "-m", "sitl", "--scenario", scenario, "--companion-port", str(companion_port),
-           "--gcs-port", "0", "--host", "127.0.0.1", "--camera-port", str(camera_port), "--log", str(gt_log),
+           "--gcs-port", str(gcs_port), "--host", "127.0.0.1", "--camera-port", str(camera_port), "--log", str(gt_log),
            "--duration", f"{duration_s:g}"]  # fmt: skip
     if seed is not None:
         cmd += ["--seed", str(seed)]
@@ -174,6 +176,8 @@ def fly(
     for the duration and the vehicle ended landed and disarmed (by ground truth)."""
     out_dir = Path(log_dir or config.runtime.log_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    # each mission flies a fresh SITL boot: its restart-guard markers live with its logs
+    config = config.model_copy(update={"runtime": config.runtime.model_copy(update={"state_dir": str(out_dir)})})
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     gt_path, err_path = out_dir / f"sitl-{stamp}-{os.getpid()}.jsonl", out_dir / f"sitl-{stamp}-{os.getpid()}.stderr"
     mav_port, cam_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
@@ -184,7 +188,7 @@ def fly(
     try:
         result, log_path = asyncio.run(serve(
             config, url=f"udpin:127.0.0.1:{mav_port}", camera_url=f"sitl://127.0.0.1:{cam_port}",
-            mission=mission, log_dir=str(out_dir), seed=0 if seed is None else seed,
+            mission=mission, log_dir=str(out_dir), seed=0 if seed is None else seed, start_mode="auto",
         ))  # fmt: skip
     finally:
         sitl_rc = stop_sitl(proc)

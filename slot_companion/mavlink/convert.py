@@ -77,6 +77,13 @@ def local_position_ned(msg) -> tuple[np.ndarray, np.ndarray]:
     return ned_to_enu(p), ned_to_enu(v)
 
 
+def home_position(msg) -> tuple[np.ndarray, float]:
+    """HOME_POSITION -> (home_w_m in the local frame, world ENU; altitude m AMSL)."""
+    p = _finite("HOME_POSITION local position", (msg.x, msg.y, msg.z), TelemetryRejected)
+    alt = _finite("HOME_POSITION altitude", (msg.altitude * 1e-3,), TelemetryRejected)
+    return ned_to_enu(p), float(alt[0])
+
+
 def attitude_quaternion(msg) -> tuple[np.ndarray, np.ndarray]:
     """ATTITUDE_QUATERNION -> (q_wb ENU/FLU, omega_b_rad_s FLU)."""
     q = _unit_quat("ATTITUDE_QUATERNION q", (msg.q1, msg.q2, msg.q3, msg.q4), TelemetryRejected)
@@ -267,5 +274,6 @@ __all__ = [
     "AttitudeTarget", "GimbalAttitude", "GimbalPitchYaw", "Odometry", "SetpointRejected", "TelemetryRejected",
     "TYPE_MASK_ATTITUDE", "TYPE_MASK_BODY_RATE", "attitude_quaternion", "attitude_target",
     "attitude_target_to_setpoint", "gimbal_attitude", "gimbal_device_attitude", "gimbal_pitchyaw",
-    "gimbal_pitchyaw_to_angles", "joint_angles_from_rotation", "local_position_ned", "odometry", "tilt_of",
+    "gimbal_pitchyaw_to_angles", "home_position", "joint_angles_from_rotation", "local_position_ned", "odometry",
+    "tilt_of",
 ]

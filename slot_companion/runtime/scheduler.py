@@ -1,0 +1,229 @@
+"""Control scheduling: the camera intake and the control loop that runs ``Pipeline.step`` in one worker thread.
+
+- Camera: ``FrameSource.read`` in its own thread keeps only the newest frame (SITL frames carry the
+  simulator's clock and are mapped through TIMESYNC like telemetry; other sources use our clock).
+- Control at ``runtime.control_rate_hz``: each tick plans for ``t_plan`` = now + ``runtime.solve_time_s``
+  (when its output reaches the wire): it hands the newest vehicle state, predicted forward by its age plus
+  the solve time (:func:`~.telemetry.predict_state`), and the frame that arrived since the last cycle to
+  ``pipeline.step`` in the worker (``loop.run_in_executor``; never two solves at
+  once). A tick that finds the worker busy is skipped (``skipped_cycles``); a cycle longer than its period
+  is a missed deadline (``missed_deadlines``). Each cycle's record (inputs, state age and prediction,
+  setpoint, status, time) goes to the flight log from the worker. The output is offered to the streamer;
+  with ``runtime.state_source: vision`` each new VO estimate goes to the autopilot as ODOMETRY +
+  VISION_POSITION_ESTIMATE.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import logging
+import math
+import time
+import traceback
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+
+from ..mavlink.vision_messages import vo_messages
+from ..perception.frames import Frame, FrameCorrupt, FrameSourceClosed, FrameStalled
+from .flight_log import jsonable
+from .pipeline import CycleInputs, CycleOutputs
+from .telemetry import autopilot_time_to_local, predict_state
+
+log = logging.getLogger(__name__)
+
+
+class ControlLoop:
+    def __init__(self, cfg, pipeline, link, telemetry, streamer, counters, clock: Callable[[], float], t0: float,
+                 flight_log=None, frame_source=None, frame_clock: str = "local") -> None:  # fmt: skip
+        if frame_clock not in ("local", "autopilot"):
+            raise ValueError(f"frame_clock must be 'local' or 'autopilot', got {frame_clock!r}")
+        self.cfg, self.pipeline, self.link, self.telemetry = cfg, pipeline, link, telemetry
+        self.streamer, self.counters, self.clock, self.t0 = streamer, counters, clock, t0
+        self.flight_log, self.frame_source, self.frame_clock = flight_log, frame_source, frame_clock
+        self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pipeline")
+        self.solve: asyncio.Future | None = None
+        self.solve_started_t = -math.inf  # when the running (or last) cycle was handed to the worker
+        self.frame: Frame | None = None
+        self.last_tick = -math.inf
+        self.last_output_t = -math.inf  # when the last cycle without a pipeline error ended
+        self.last_status: dict = {}
+        self.consecutive_errors = 0
+        self.cycle_index = 0
+        self.generation = 0  # bumped by reset(): older cycles' outputs are stale
+        self.vo_sent_t: float | None = None  # t_s of the last VO estimate sent to the autopilot
+
+    # ------------------------------------------------------------------ camera
+    async def camera(self) -> None:
+        loop = asyncio.get_running_loop()
+        reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="camera")
+        timeout = self.cfg.perception.frame_timeout_s
+        try:
+            while True:
+                try:
+                    frame = await loop.run_in_executor(reader, self.frame_source.read, timeout)
+                except FrameStalled:
+                    self.counters.frame_stalls += 1
+                    continue
+                except FrameCorrupt:
+                    self.counters.frame_errors += 1
+                    continue
+                except FrameSourceClosed as exc:
+                    self.counters.frame_errors += 1
+                    (log.warning if self.link.autopilot.known else log.debug)("camera: %s", exc)
+                    await asyncio.sleep(1.0)
+                    continue
+                if self.frame_clock == "autopilot":
+                    t = autopilot_time_to_local(self.link, frame.t_s, self.clock(), max_early_s=1.0)
+                    frame = dataclasses.replace(frame, t_s=t)
+                self.counters.frames += 1
+                if self.frame is not None:
+                    self.counters.frames_skipped += 1
+                self.frame = frame
+        finally:
+            reader.shutdown(wait=False, cancel_futures=True)
+
+    # ------------------------------------------------------------------ control
+    async def run(self) -> None:
+        period = 1.0 / self.cfg.runtime.control_rate_hz
+        loop = asyncio.get_running_loop()
+        next_t = self.clock()
+        while True:
+            now = self.clock()
+            self.last_tick = now
+            if self.solve is not None and not self.solve.done():
+                self.counters.skipped_cycles += 1
+            else:
+                frame, self.frame = self.frame, None
+                state = self.telemetry.vehicle_state()
+                t_plan = now + self.cfg.runtime.solve_time_s  # the instant this cycle's output reaches the wire
+                ages = None
+                if state is not None:
+                    stamp = state.t_s
+                    state = predict_state(state, t_plan - stamp)
+                    ages = (now - stamp, state.t_s - stamp)  # measured age, prediction (s)
+                inputs = CycleInputs(t_plan, state, frame)
+                self.cycle_index += 1
+                self.solve_started_t = now
+                self.solve = loop.run_in_executor(self.worker, self._cycle, self.cycle_index, inputs, ages,
+                                                  self.generation)  # fmt: skip
+                self.solve.add_done_callback(self._on_cycle_done)
+            next_t += period
+            delay = next_t - self.clock()
+            if delay < -period:
+                self.counters.control_slips += 1
+                next_t = self.clock()
+                delay = 0.0
+            await asyncio.sleep(max(0.0, delay))
+
+    def hung_s(self) -> float:
+        """s the cycle in the worker has been running (0 when none runs)."""
+        if self.solve is None or self.solve.done():
+            return 0.0
+        return self.clock() - self.solve_started_t
+
+    async def reset(self) -> None:
+        """Forget the planners' warm starts and the last output: a new handover starts from scratch. Runs
+        in the worker after any solve in progress; outputs of cycles started before it are dropped."""
+        self.generation += 1
+        self.last_status = {}
+        self.consecutive_errors = 0
+        if hasattr(self.pipeline, "reset"):
+            await asyncio.wrap_future(self.worker.submit(self.pipeline.reset))
+
+    def _cycle(self, index: int, inputs: CycleInputs, ages: tuple[float, float] | None, generation: int = 0):
+        """In the worker thread: one pipeline step, then its flight-log record."""
+        t0 = time.perf_counter()
+        out: CycleOutputs | None = None
+        error = tb = None
+        try:
+            out = self.pipeline.step(inputs)
+        except Exception as exc:  # a pipeline bug must not take the service down
+            error = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+            tb = traceback.format_exc()
+        vision = self._vision_messages(inputs) if out is not None else ()
+        cycle_s = time.perf_counter() - t0
+        if self.flight_log is not None:
+            rec = {"i": index, "t_s": inputs.t_s - self.t0, "cycle_ms": cycle_s * 1e3,
+                   "inputs": _summary(inputs, self.t0, ages)}  # fmt: skip
+            if out is not None:
+                rec["setpoint"] = out.setpoint.as_dict() if out.setpoint is not None else None
+                rec["status"] = out.status
+            else:
+                rec["error"] = error
+                rec["traceback"] = tb
+            try:
+                self.flight_log.cycle(rec)
+            except (TypeError, ValueError) as exc:  # an unserialisable status must not lose the cycle
+                self.flight_log.cycle({"i": index, "t_s": rec["t_s"], "log_error": str(exc)})
+        return index, out, error, cycle_s, vision, generation
+
+    def _vision_messages(self, inputs: CycleInputs) -> tuple:
+        """With ``runtime.state_source: vision``: ODOMETRY + VISION_POSITION_ESTIMATE of a VO estimate
+        not forwarded before, as PX4's external-vision input expects (nothing while VO is lost).
+        Stamped with our clock in us; PX4 maps it to its own through TIMESYNC."""
+        if self.cfg.runtime.state_source != "vision" or inputs.vehicle is None:
+            return ()
+        vo = getattr(self.pipeline, "vo_estimate", None)
+        if vo is None or vo.t_s == self.vo_sent_t:
+            return ()
+        self.vo_sent_t = vo.t_s
+        try:
+            return vo_messages(vo, int(vo.t_s * 1e6), inputs.vehicle.gimbal_angles_rad, self.cfg.gimbal.axes)
+        except ValueError:  # a non-finite estimate is never fed to the EKF
+            self.counters.vision_rejected += 1
+            return ()
+
+    def _on_cycle_done(self, fut: asyncio.Future) -> None:
+        if fut.cancelled():
+            return
+        c = self.counters
+        try:
+            index, out, error, cycle_s, vision, generation = fut.result()
+        except Exception as exc:  # e.g. the log's disk is full
+            c.pipeline_errors += 1
+            self.consecutive_errors += 1
+            log.error("control cycle failed: %s", exc)
+            return
+        c.cycles += 1
+        c.solve_ms.append(cycle_s * 1e3)
+        if len(c.solve_ms) > 200_000:
+            del c.solve_ms[:100_000]
+        if cycle_s > 1.0 / self.cfg.runtime.control_rate_hz:
+            c.missed_deadlines += 1
+        if error is not None:
+            c.pipeline_errors += 1
+            self.consecutive_errors += 1
+            if c.pipeline_errors <= 3:
+                log.error("pipeline step failed: %s", error)
+            return
+        if generation != self.generation:
+            return  # planned before a reset: never on the wire
+        self.consecutive_errors = 0
+        self.last_output_t = self.clock()
+        self.last_status = out.status or {}
+        for msg in vision:  # sent from the event loop's thread, like every other message
+            self.link.send(msg)
+            c.vision_sent += 1
+        if out.setpoint is None:
+            return
+        why = self.streamer.offer(index, out.setpoint)
+        if why is not None and c.rejected_setpoints <= 3:
+            log.warning("setpoint refused: %s", why)
+
+    def close(self) -> None:
+        self.worker.shutdown(wait=False, cancel_futures=True)
+
+
+def _summary(inputs: CycleInputs, t0: float, ages: tuple[float, float] | None) -> dict:
+    """A compact, JSON-able summary of one cycle's inputs (times relative to the daemon's start): the state
+    as predicted, its measured age at the cycle (s) and how far it was predicted (s)."""
+    v = inputs.vehicle
+    out: dict = {"frame_t_s": None if inputs.frame is None else inputs.frame.t_s - t0}
+    if v is not None:
+        out["state"] = {"t_s": v.t_s - t0, "pos_w_m": v.pos_w_m, "vel_w_m_s": v.vel_w_m_s, "q_wb": v.q_wb,
+                        "gimbal_rad": v.gimbal_angles_rad}  # fmt: skip
+        if ages is not None:
+            out["state_age_s"], out["state_predicted_s"] = ages
+        out["frame_age_s"] = None if inputs.frame is None else inputs.t_s - inputs.frame.t_s
+    return jsonable(out)

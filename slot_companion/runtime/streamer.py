@@ -1,0 +1,175 @@
+"""The setpoint streamer: at ``mavlink.setpoint_rate_hz``, either tracking setpoints or hold setpoints.
+
+States:
+- ``off``: nothing is sent (on the ground, link lost, stopped).
+- ``hold``: SET_POSITION_TARGET_LOCAL_NED at the current pose (position + yaw). Outside OFFBOARD the pose
+  follows the vehicle (PX4 ignores these setpoints there, and their stream lets the pilot select OFFBOARD);
+  in OFFBOARD it is frozen, so the autopilot holds there on its own estimate.
+- ``track``: the newest planner output as SET_ATTITUDE_TARGET (type_mask 7 or 128) and, while the
+  companion owns the gimbal, GIMBAL_MANAGER_SET_PITCHYAW. Sent only while the autopilot's last heartbeat
+  says OFFBOARD: the first send after a mode change away from OFFBOARD is a hold at the current pose, and
+  the streamer stays in ``hold`` (``preemptions`` counts these switches).
+
+The thrust of a tracking setpoint is re-mapped through the online hover-thrust estimate before it is
+encoded. A setpoint that ``mavlink.convert`` refuses (non-finite, out of bounds) is never sent; the
+previous one stays (``rejected_setpoints``). Times on the daemon's clock (s).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+from collections.abc import Callable
+
+from pymavlink.dialects.v20 import common as mav
+
+from ..geometry import quat_to_euler
+from ..mavlink import convert
+from ..mavlink.position_target import hold_target, position_target_message
+
+STATES = ("off", "hold", "track")
+
+
+class SetpointStreamer:
+    def __init__(self, cfg, link, telemetry, counters, clock: Callable[[], float], t0: float,
+                 hover=None) -> None:  # fmt: skip
+        self.cfg, self.link, self.telemetry, self.counters = cfg, link, telemetry, counters
+        self.clock, self.t0, self.hover = clock, t0, hover
+        self.state = "off"
+        self.gimbal_owned = False
+        self.encoded: tuple[int, convert.AttitudeTarget, convert.GimbalPitchYaw] | None = None  # (cycle, ...)
+        self.encoded_t = -math.inf  # when the last valid tracking setpoint was made
+        self.sent_thrust: float | None = None  # the last collective thrust sent (autopilot's 0..1), or None
+        self.hold = None  # the current hold's PositionTarget (NED)
+        self._sent_cycle = -1
+        self._last_send: float | None = None
+        self.first_send: float | None = None
+        self.stream_s = 0.0  # s spent streaming (sum of send intervals)
+        self.stream_sends = 0
+        self.last_hold_t = -math.inf
+        self.last_track_t = -math.inf
+
+    # ------------------------------------------------------------------ control
+    def set_state(self, state: str) -> None:
+        if state not in STATES:
+            raise ValueError(f"unknown streamer state {state!r}")
+        if state != "track":
+            self.sent_thrust = None
+        if state == "off":
+            self._last_send = None
+        if state == "track" and self.state != "track":
+            self.encoded, self.encoded_t = None, -math.inf  # never a setpoint planned before this handover
+        self.state = state
+
+    @property
+    def streaming(self) -> bool:
+        return self.state != "off"
+
+    def offer(self, index: int, sp) -> str | None:
+        """Encode a planner setpoint (``runtime.supervisor.Setpoint``) for tracking; why it was refused, or None."""
+        c, rt, fs = self.counters, self.cfg.runtime, self.cfg.failsafe
+        thrust = sp.thrust_norm
+        if self.hover is not None and math.isfinite(thrust):
+            thrust = self.hover.to_autopilot(thrust, self.cfg.vehicle.hover_thrust)
+        try:
+            att = convert.attitude_target(_with_thrust(sp, thrust), rt.setpoint_type, fs.max_tilt_rad,
+                                          self.cfg.sl_mpc.body_rate_max_rad_s)  # fmt: skip
+            gim = convert.gimbal_pitchyaw(sp.gimbal_angles_rad, sp.gimbal_rates_rad_s, self.cfg.gimbal.joints)
+        except convert.SetpointRejected as exc:
+            c.rejected_setpoints += 1
+            return str(exc)
+        self.encoded = (index, att, gim)
+        self.encoded_t = self.clock()
+        return None
+
+    # ------------------------------------------------------------------ the stream
+    async def run(self) -> None:
+        period = 1.0 / self.cfg.mavlink.setpoint_rate_hz
+        next_t = self.clock()
+        while True:
+            self.send_once()
+            next_t += period
+            delay = next_t - self.clock()
+            if delay < -period:
+                next_t = self.clock()
+                delay = 0.0
+            await asyncio.sleep(max(0.0, delay))
+
+    def send_once(self) -> None:
+        if self.state == "track" and self.link.autopilot.mode != "OFFBOARD":
+            self.counters.preemptions += 1
+            self.set_state("hold")  # someone else has the vehicle: from now on only holds at the current pose
+        if self.state == "track":
+            if self.encoded is not None:
+                self._send_tracking()
+        elif self.state == "hold":
+            self._send_hold()
+
+    def _send_hold(self) -> None:
+        follow = self.link.autopilot.mode != "OFFBOARD"
+        if follow or self.hold is None:
+            pose = self._current_pose()
+            if pose is None:
+                return
+            try:
+                self.hold = hold_target(*pose)
+            except convert.SetpointRejected:
+                self.counters.rejected_setpoints += 1
+                return
+        m = self.cfg.mavlink
+        self.link.send(position_target_message(self.hold, self._t_ms(), m.target_system, m.target_component))
+        self.counters.hold_setpoints_sent += 1
+        self.last_hold_t = self.clock()
+        self._count_send(None)
+
+    def _current_pose(self) -> tuple | None:
+        t = self.telemetry
+        if t.pos is None or t.att is None:
+            return None
+        return t.pos[2], float(quat_to_euler(t.att[2])[2])
+
+    def _send_tracking(self) -> None:
+        index, att, gim = self.encoded
+        m = self.cfg.mavlink
+        self.link.send(mav.MAVLink_set_attitude_target_message(
+            self._t_ms(), m.target_system, m.target_component, att.type_mask, att.q,
+            att.body_roll_rate, att.body_pitch_rate, att.body_yaw_rate, att.thrust))  # fmt: skip
+        if self.gimbal_owned:
+            self.link.send(mav.MAVLink_gimbal_manager_set_pitchyaw_message(
+                m.target_system, m.target_component, gim.flags, m.gimbal_device_id,
+                gim.pitch, gim.yaw, gim.pitch_rate, gim.yaw_rate))  # fmt: skip
+        self.sent_thrust = att.thrust
+        self.last_track_t = self.clock()
+        self._count_send(index)
+
+    def _t_ms(self) -> int:
+        return int((self.clock() - self.t0) * 1e3) & 0xFFFFFFFF
+
+    def _count_send(self, index: int | None) -> None:
+        now = self.clock()
+        c = self.counters
+        c.setpoints_sent += 1
+        if index is not None:
+            if index == self._sent_cycle:
+                c.setpoints_resent += 1
+            self._sent_cycle = index
+        if self._last_send is not None:
+            gap = now - self._last_send
+            c.max_setpoint_gap_s = max(c.max_setpoint_gap_s, gap)
+            if len(c.gap_ms) < 500_000:
+                c.gap_ms.append(gap * 1e3)
+            self.stream_s += gap
+            self.stream_sends += 1
+        elif self.first_send is None:
+            self.first_send = now
+        self._last_send = now
+
+    @property
+    def rate_hz(self) -> float | None:
+        """Mean send rate over the time spent streaming, or None before two sends."""
+        return self.stream_sends / self.stream_s if self.stream_s > 0 else None
+
+
+def _with_thrust(sp, thrust: float):
+    return sp if thrust == sp.thrust_norm else dataclasses.replace(sp, thrust_norm=thrust)

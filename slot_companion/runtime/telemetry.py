@@ -1,0 +1,141 @@
+"""Telemetry and time mapping: the latest vehicle state from the autopilot's messages, on our clock.
+
+- Position, velocity (LOCAL_POSITION_NED) and attitude, rates (ATTITUDE_QUATERNION) are stamped in the
+  autopilot's time (``time_boot_ms``) mapped to our monotonic clock through TIMESYNC (the link accepts
+  TIMESYNC from the autopilot only); the arrival time until TIMESYNC has answered.
+- Gimbal joint angles from GIMBAL_DEVICE_ATTITUDE_STATUS; who controls the gimbal from
+  GIMBAL_MANAGER_STATUS. No gimbal status means no vehicle state (never silent zero angles).
+- EXTENDED_SYS_STATE's landed state; HOME_POSITION's local position and altitude; STATUSTEXT.
+- An autopilot reboot shows as ``time_boot_ms`` going back by more than ``REBOOT_STEP_S``
+  (``reboots`` counts them; the sequencer re-reads the autopilot's parameters then).
+
+:func:`predict_state` carries a state forward by its age plus the expected solve time before it seeds
+the MPC (constant velocity and body rates). Frames: world ENU, body FLU (NED/FRD only in ``mavlink``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mav
+
+from ..geometry import quat_from_axis_angle, quat_mul, quat_normalize, quat_to_rot
+from ..mavlink import convert
+from .pipeline import VehicleState
+
+TELEMETRY = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "GIMBAL_DEVICE_ATTITUDE_STATUS", "GIMBAL_MANAGER_STATUS",
+             "EXTENDED_SYS_STATE", "HOME_POSITION", "STATUSTEXT")  # fmt: skip
+REBOOT_STEP_S = 1.0  # s, time_boot_ms going back by more than this is a reboot
+MAX_PREDICT_S = 0.1  # s, a state is never predicted further than this (an older one is stale anyway)
+
+
+def autopilot_time_to_local(link, t_autopilot_s: float, arrival_s: float, max_early_s: float) -> float:
+    """An autopilot-clock stamp (s) on our clock through TIMESYNC, never later than ``arrival_s`` (the sync has
+    sub-ms errors); ``arrival_s`` itself before the sync has answered or when the mapped time is implausible
+    (``max_early_s`` or more before arrival)."""
+    t = link.to_local_time(t_autopilot_s)
+    if t is None or not arrival_s - max_early_s < t:
+        return arrival_s
+    return min(t, arrival_s)
+
+
+def predict_state(state: VehicleState, dt_s: float) -> VehicleState:
+    """``state`` carried ``dt_s`` (s, clipped to [0, MAX_PREDICT_S]) forward: position by the velocity,
+    attitude by the body rates, gimbal by its rates; ``t_s`` advanced by the same amount."""
+    dt = min(max(float(dt_s), 0.0), MAX_PREDICT_S)
+    if dt == 0.0:
+        return state
+    w = np.asarray(state.omega_b_rad_s, float)
+    angle = float(np.linalg.norm(w)) * dt
+    q = state.q_wb
+    if angle > 0.0:
+        q = quat_normalize(quat_mul(q, quat_from_axis_angle(w / np.linalg.norm(w), angle)))
+    return dataclasses.replace(
+        state, t_s=state.t_s + dt, pos_w_m=state.pos_w_m + state.vel_w_m_s * dt, q_wb=q,
+        gimbal_angles_rad=state.gimbal_angles_rad + state.gimbal_rates_rad_s * dt,
+    )  # fmt: skip
+
+
+class Telemetry:
+    """Latest vehicle state assembled from the autopilot's telemetry. Times on the daemon's clock (s)."""
+
+    def __init__(self, axes: tuple[str, ...], link, clock: Callable[[], float]) -> None:
+        self.axes, self.link, self.clock = axes, link, clock
+        self.pos = self.att = None  # (t_s, arrival_s, values...)
+        self.gimbal: tuple[np.ndarray, np.ndarray] | None = None
+        self.gimbal_primary: tuple[int, int] | None = None  # GIMBAL_MANAGER_STATUS primary control (sys, comp)
+        self.gimbal_status_t: float = -math.inf  # arrival of the last GIMBAL_MANAGER_STATUS
+        self.landed_state = mav.MAV_LANDED_STATE_UNDEFINED
+        self.home_amsl_m: float | None = None
+        self.home_w_m: np.ndarray | None = None  # HOME_POSITION's local position (m, world ENU)
+        self.rejected = 0
+        self.reboots = 0
+        self.boot_ms: int | None = None  # the autopilot's latest time_boot_ms
+        self.status_texts: list[str] = []
+
+    def _stamp(self, time_boot_ms: int, arrival: float) -> float:
+        if self.boot_ms is not None and time_boot_ms < self.boot_ms - REBOOT_STEP_S * 1e3:
+            self.reboots += 1
+            self.pos = self.att = None  # nothing from before the reboot describes the vehicle now
+        self.boot_ms = int(time_boot_ms)
+        return autopilot_time_to_local(self.link, time_boot_ms * 1e-3, arrival, max_early_s=0.5)
+
+    def on_message(self, msg) -> None:
+        now = self.clock()
+        ap = self.link.autopilot
+        if ap.known and (msg.get_srcSystem(), msg.get_srcComponent()) != (ap.system_id, ap.component_id):
+            return
+        name = msg.get_type()
+        try:
+            if name == "LOCAL_POSITION_NED":
+                p, v = convert.local_position_ned(msg)
+                self.pos = (self._stamp(msg.time_boot_ms, now), now, p, v)
+            elif name == "ATTITUDE_QUATERNION":
+                q, w = convert.attitude_quaternion(msg)
+                self.att = (self._stamp(msg.time_boot_ms, now), now, q, w)
+            elif name == "GIMBAL_DEVICE_ATTITUDE_STATUS":
+                q_wb = self.att[2] if self.att is not None else None
+                self.gimbal = convert.gimbal_device_attitude(msg, self.axes, q_wb)
+            elif name == "GIMBAL_MANAGER_STATUS":
+                self.gimbal_primary = (int(msg.primary_control_sysid), int(msg.primary_control_compid))
+                self.gimbal_status_t = now
+            elif name == "EXTENDED_SYS_STATE":
+                self.landed_state = int(msg.landed_state)
+            elif name == "HOME_POSITION":
+                self.home_w_m, self.home_amsl_m = convert.home_position(msg)
+            elif name == "STATUSTEXT":
+                text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else str(msg.text)
+                self.status_texts.append(text.split("\x00", 1)[0])
+                del self.status_texts[:-20]
+        except (convert.TelemetryRejected, ValueError):
+            self.rejected += 1
+
+    @property
+    def in_air(self) -> bool:
+        return self.landed_state == mav.MAV_LANDED_STATE_IN_AIR
+
+    @property
+    def on_ground(self) -> bool:
+        return self.landed_state == mav.MAV_LANDED_STATE_ON_GROUND
+
+    def vehicle_state(self) -> VehicleState | None:
+        """The newest state, or None before position, attitude and gimbal have all arrived."""
+        if self.pos is None or self.att is None or self.gimbal is None:
+            return None
+        g, gr = self.gimbal
+        return VehicleState(min(self.pos[0], self.att[0]), self.pos[2], self.pos[3], self.att[2], self.att[3], g, gr)
+
+    def vertical_thrust(self, thrust_norm: float) -> float | None:
+        """T cos(tilt) of a collective thrust ``thrust_norm`` at the current attitude; None without one."""
+        if self.att is None:
+            return None
+        return float(thrust_norm * quat_to_rot(self.att[2])[2, 2])
+
+    def age_s(self) -> float:
+        """s since the older of position and attitude arrived (inf before both)."""
+        if self.pos is None or self.att is None:
+            return math.inf
+        return self.clock() - min(self.pos[1], self.att[1])

@@ -1,0 +1,193 @@
+"""The daemon against the in-process SITL (auto mode, named explicitly) with scripted pipelines: the thrust map
+learns a hover thrust 10 % off its seed, the gimbal is watched and released, a hung solver starves the systemd
+watchdog, and lax offboard-loss parameters are refused before arming."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from sitl.runner import RunnerOptions, start_in_thread
+from slot_companion.config import load_config
+from slot_companion.geometry import euler_to_quat, quat_to_euler
+from slot_companion.mavlink.link import MavlinkLink
+from slot_companion.runtime.daemon import CompanionDaemon, SystemdNotifier
+from slot_companion.runtime.flight_log import FlightLog
+from slot_companion.runtime.mission import Mission
+from slot_companion.runtime.pipeline import CycleOutputs, Setpoint
+
+
+class AltitudeHold:
+    """Level attitude, collective thrust from a PD on altitude through the model's hover thrust (the config's)."""
+
+    def __init__(self, cfg, z_ref_m: float, hang: threading.Event | None = None,
+                 release: threading.Event | None = None) -> None:  # fmt: skip
+        self.cfg, self.z_ref, self.hang, self.release = cfg, z_ref_m, hang, release
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, inputs):
+        if self.hang is not None and self.hang.is_set():
+            self.release.wait(60.0)  # a solver that does not return (until the test ends)
+        v = inputs.vehicle
+        n_g = self.cfg.gimbal.n_g
+        if v is None:
+            return CycleOutputs(None, {"mode": "no_state"})
+        a = 3.0 * (self.z_ref - v.pos_w_m[2]) - 2.5 * v.vel_w_m_s[2]
+        thrust = self.cfg.vehicle.hover_thrust * (1.0 + a / self.cfg.vehicle.gravity_m_s2)
+        yaw = float(quat_to_euler(v.q_wb)[2])
+        sp = Setpoint(inputs.t_s, euler_to_quat(0.0, 0.0, yaw), np.zeros(3), float(np.clip(thrust, 0.1, 0.9)),
+                      np.full(n_g, 0.3), np.zeros(n_g), "sl_mpc")  # fmt: skip
+        return CycleOutputs(sp, {"mode": "track", "supervisor": {"consecutive_failures": 0}})
+
+
+async def _session(tmp_path, pipeline, duration_s, *, during=None, params=None, notifier=None, extra=()):
+    """One auto session against a fresh in-process SITL; ``during(d, runner)`` runs once OFFBOARD is reached."""
+    cfg = load_config([], ["runtime.flight_altitude_m=1.5", f"runtime.state_dir={tmp_path}", *extra])
+    link = await MavlinkLink("udpin:127.0.0.1:0").start()
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    runner, thread, stop = start_in_thread(RunnerOptions(scenario=None, camera=False, endpoints=(
+        f"udpout:127.0.0.1:{link.local_address[1]}", f"udpout:127.0.0.1:{gcs.getsockname()[1]}")))  # fmt: skip
+    for k, v in (params or {}).items():
+        runner.vehicle.autopilot.params[k] = v
+    flight_log = FlightLog(tmp_path, cfg)
+    d = CompanionDaemon(cfg, pipeline(cfg), link, flight_log=flight_log, mission=Mission(duration_s=duration_s),
+                        notifier=notifier, start_mode="auto")  # fmt: skip
+    samples = []
+    try:
+        task = asyncio.create_task(d.run())
+        while d.phase != "offboard" and not task.done():  # noqa: ASYNC110 - polling another object's state
+            await asyncio.sleep(0.02)
+        if during is not None and not task.done():
+            await during(d, runner, gcs)
+        while not task.done():
+            samples.append((d.now(), runner.vehicle.pos_w_m[2], d.hover.h))  # world z (m), like the pipeline's
+            await asyncio.sleep(0.05)  # noqa: ASYNC110 - sampling the SITL while the session runs
+        result = task.result()
+        await asyncio.sleep(0.3)  # the SITL's state after the session ended (a release is ACKed before the end)
+        d.final_gimbal_primary = runner.mavlink.gimbal_control.primary
+    finally:
+        stop.set()
+        thread.join(5.0)
+        await link.close()
+        flight_log.close()
+        gcs.close()
+        runner.close()
+    return d, result, runner, np.asarray(samples)
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_the_thrust_map_learns_a_hover_thrust_10_percent_off_its_seed(tmp_path):
+    true_hover = 0.45  # the SITL airframe's (sitl/airframes/default.yaml)
+    seed = round(true_hover * 1.1, 4)  # its MPC_THR_HOVER parameter says 10 % more (a stale airframe setting)
+    d, result, runner, s = await _session(tmp_path, lambda c: AltitudeHold(c, 1.6), 21.0,
+                                          params={"MPC_THR_HOVER": seed})  # fmt: skip
+    assert result.status == "completed", result.reason
+    assert d.hover.seed == pytest.approx(seed, abs=1e-4)
+    t_off = result.timings["phase_offboard"]
+    err = np.abs(s[:, 2] - true_hover) / true_hover
+    converged = s[(err < 0.02) & (s[:, 0] > t_off)]
+    assert converged.size, "the estimate never came within 2 %"
+    t_conv = converged[0, 0] - t_off
+    hover = s[(s[:, 0] > t_off + 10.0) & (s[:, 0] < t_off + 20.0)]
+    alt_err = np.max(np.abs(hover[:, 1] - 1.6))
+    print(f"hover thrust: seed {seed}, true {true_hover}, estimate {d.hover.h:.4f} after the flight; within 2 % "
+          f"{t_conv:.1f} s after OFFBOARD; altitude error over 10 s of hover {alt_err:.3f} m")
+    assert t_conv < 10.0 and np.all(err[s[:, 0] > t_off + 10.0] < 0.02)
+    assert alt_err < 0.1
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_the_gimbal_is_watched_given_up_to_another_controller_and_released(tmp_path):
+    async def ground_station_takes_the_gimbal(d, runner, gcs):
+        await asyncio.sleep(1.0)
+        assert d.streamer.gimbal_owned and runner.mavlink.gimbal_control.primary == (1, 191)
+        gcs_mav = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+        msg = mav.MAVLink_command_long_message(1, 1, mav.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, 0, 255, 190, -1, -1,
+                                               math.nan, math.nan, 0)  # fmt: skip
+        sitl_port = runner.mavlink.endpoints[1].sock.getsockname()[1]
+        gcs.sendto(msg.pack(gcs_mav), ("127.0.0.1", sitl_port))
+        t0 = time.monotonic()
+        while d.streamer.gimbal_owned and time.monotonic() - t0 < 3.0:  # noqa: ASYNC110 - another object's state
+            await asyncio.sleep(0.05)
+
+    d, result, runner, _ = await _session(tmp_path, lambda c: AltitudeHold(c, 1.5), 4.0,
+                                          during=ground_station_takes_the_gimbal)  # fmt: skip
+    assert result.status == "completed", result.reason
+    assert "gimbal_lost" in result.timings and d.counters.gimbal_lost == 1
+    assert d.final_gimbal_primary == (255, 190)  # the companion never took it back ...
+    assert "gimbal_released" not in result.timings  # ... nor released what it no longer had
+
+    d2, result2, runner2, _ = await _session(tmp_path, lambda c: AltitudeHold(c, 1.5), 2.0)
+    assert result2.status == "completed" and "gimbal_released" in result2.timings
+    assert d2.final_gimbal_primary == (0, 0)  # released on exit
+
+
+def _notify_socket(tmp_path):
+    path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.setblocking(False)
+    return sock, {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "200000", "WATCHDOG_PID": str(os.getpid())}
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_a_hung_solver_starves_the_watchdog_and_the_vehicle_holds(tmp_path):
+    hang, release = threading.Event(), threading.Event()
+    sock, env = _notify_socket(tmp_path)
+    notifier = SystemdNotifier(env)
+    pings: list[float] = []
+    hung_at: list[float] = []
+
+    async def collect(d, runner, gcs):
+        t_end = time.monotonic() + 6.0
+        while time.monotonic() < t_end:
+            if not hung_at and time.monotonic() > t_end - 4.0:
+                hang.set()
+                hung_at.append(time.monotonic())
+            try:
+                while True:
+                    if sock.recv(4096) == b"WATCHDOG=1":
+                        pings.append(time.monotonic())
+            except BlockingIOError:
+                pass
+            await asyncio.sleep(0.02)
+
+    try:
+        d, result, runner, _ = await _session(tmp_path, lambda c: AltitudeHold(c, 1.5, hang, release), 30.0,
+                                              during=collect, notifier=notifier)  # fmt: skip
+    finally:
+        release.set()
+        sock.close()
+        notifier.close()
+    t_hang = hung_at[0]
+    before = [t for t in pings if t < t_hang]
+    after = [t for t in pings if t > t_hang + 1.2]  # WATCHDOG_STALE_S 1 s + one ping period
+    assert len(before) >= 5 and not after, (len(before), after)
+    assert result.status == "failsafe" and "pipeline stalled" in result.reason
+    assert "hold" in result.timings  # AUTO.LOITER: the autopilot holds on its own
+    print(f"watchdog: {len(before)} pings before the hang, none from {1.2} s after it; {result.reason}")
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize(
+    ("params", "reason"),
+    [({"COM_OF_LOSS_T": 5.0}, "COM_OF_LOSS_T 5 s is longer"), ({"COM_OBL_RC_ACT": 6}, "COM_OBL_RC_ACT 6")],
+)
+async def test_lax_offboard_loss_parameters_are_refused_before_arming(tmp_path, params, reason):
+    d, result, runner, _ = await _session(tmp_path, lambda c: AltitudeHold(c, 1.5), 5.0, params=params)
+    assert result.status == "refused" and reason in result.reason, result.reason
+    assert not any(msg == "armed" for _, msg in runner.vehicle.autopilot.events)

@@ -1,0 +1,153 @@
+"""End to end, ``pilot`` start mode: the SITL and ``slot-companion run`` as subprocesses, a scripted pilot on the
+ground-station port.
+
+The pilot arms, takes off and selects OFFBOARD; the companion tracks the object for 15 s; the pilot switches
+to POSCTL, later selects OFFBOARD again; then the service gets SIGTERM in the air. From the companion's
+``.tlog`` and the SITL's ground truth: the companion never sent ARM, TAKEOFF, LAND or DO_SET_MODE; its
+tracking setpoints stopped within one control period of the heartbeat that showed POSCTL, and it streamed
+holds at the current pose from then on; OFFBOARD was entered only when the pilot selected it; SIGTERM
+exits 0 and leaves the vehicle flying (no landing of its own).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gcs_pilot import Pilot
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mav
+
+from slot_companion.config import load_config
+from slot_companion.evaluation.sitl_mission import _in_image, free_port, start_sitl, stop_sitl
+
+FORBIDDEN = {mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_CMD_NAV_LAND, mav.MAV_CMD_DO_SET_MODE}
+OURS = (1, 191)  # mavlink.system_id, component_id
+
+
+def _tlog(path: Path) -> list:
+    """(t_s wall, direction 'out'|'in', message) of every record of a .tlog."""
+    log = mavutil.mavlink_connection(str(path), dialect="common")
+    out = []
+    while True:
+        m = log.recv_match()
+        if m is None:
+            return out
+        if m.get_type() == "BAD_DATA":
+            continue
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        out.append((m._timestamp, "out" if src == OURS else "in", m))
+
+
+def _mode(hb) -> str:
+    main, sub = (hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF
+    return {3: "POSCTL", 6: "OFFBOARD"}.get(main, f"{main}.{sub}")
+
+
+def _ground_truth(path: Path) -> list[dict]:
+    rows = []
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        if "header" not in r:
+            rows.append(r)
+    return rows
+
+
+@pytest.mark.slow
+def test_the_pilot_hands_over_takes_back_and_the_service_stops(tmp_path):
+    cfg = load_config([])
+    cport, gport, camport = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    gt_path = tmp_path / "gt.jsonl"
+    sitl = start_sitl("ellipse", cport, camport, gt_path, 150.0, 0, tmp_path / "sitl.err", gcs_port=gport)
+    pilot = Pilot(gport)
+    comp = subprocess.Popen(
+        [sys.executable, "-m", "slot_companion", "run", "--start-mode", "pilot", "--url", f"udpin:127.0.0.1:{cport}",
+         "--camera", f"sitl://127.0.0.1:{camport}", "--log-dir", str(tmp_path), "--set",
+         f"runtime.state_dir={tmp_path}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
+    try:
+        pilot.arm_and_take_off(1.5)
+        pilot.pump(4.0)  # the companion sees the vehicle in the air and streams holds (PX4 needs them)
+        pilot.set_mode("OFFBOARD")
+        pilot.pump(15.0)  # the companion tracks
+        assert pilot.mode == "OFFBOARD"
+        pilot.set_mode("POSCTL")
+        pilot.pump(4.0)
+        assert pilot.mode == "POSCTL"  # nobody took the vehicle back from the pilot
+        pilot.set_mode("OFFBOARD")
+        pilot.pump(3.0)
+        assert comp.poll() is None
+        comp.send_signal(signal.SIGTERM)
+        out, _ = comp.communicate(timeout=30)
+        rc = comp.returncode
+        pilot.pump(2.0)
+        # still flying (OT-MPC's altitude floor is 0.8 m): the service neither landed nor dropped the vehicle
+        flying = pilot.armed and pilot.landed_state == mav.MAV_LANDED_STATE_IN_AIR and pilot.z_up_m > 0.6
+        assert flying, (pilot.armed, pilot.landed_state, pilot.z_up_m)
+        pilot.land()
+    finally:
+        if comp.poll() is None:
+            comp.kill()
+            comp.communicate()
+        pilot.close()
+        stop_sitl(sitl)
+    assert rc == 0, out
+    assert "pilot session stopped" in out, out
+
+    tlogs = sorted(tmp_path.glob("flight-*.tlog"))
+    assert len(tlogs) == 1
+    recs = _tlog(tlogs[0])
+    sent = [(t, m) for t, d, m in recs if d == "out"]
+    # 1. never a command that flies the vehicle or changes its mode
+    commands = [m for _, m in sent if m.get_type() in ("COMMAND_LONG", "COMMAND_INT")]
+    assert not [m for m in commands if m.command in FORBIDDEN], [m.command for m in commands]
+    assert not [m for _, m in sent if m.get_type() == "SET_MODE"]
+
+    # 2. the switch to POSCTL: the autopilot's heartbeats as the companion received them
+    hbs = [(t, _mode(m)) for t, d, m in recs if d == "in" and m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
+    off = [t for t, mode in hbs if mode == "OFFBOARD"]
+    t_off1 = off[0]
+    t_pos = next(t for t, mode in hbs if mode == "POSCTL" and t > t_off1)
+    t_off2 = next(t for t, mode in hbs if mode == "OFFBOARD" and t > t_pos)
+    period = 1.0 / cfg.runtime.control_rate_hz
+    att = [t for t, m in sent if m.get_type() == "SET_ATTITUDE_TARGET"]
+    late = [t - t_pos for t in att if t_pos + period < t < t_off2]
+    assert not late, f"tracking setpoints {late[:3]} s after the heartbeat that showed POSCTL"
+    holds = [(t, m) for t, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and t_pos < t < t_off2]
+    assert holds and holds[0][0] - t_pos <= period + 0.005, holds[:1]
+    assert len(holds) >= 0.9 * (t_off2 - t_pos) * cfg.mavlink.setpoint_rate_hz
+    # the holds follow the vehicle flown by the pilot (the current pose), position + yaw only
+    pos = [(t, m) for t, d, m in recs if d == "in" and m.get_type() == "LOCAL_POSITION_NED"]
+    for t, h in holds[:: max(1, len(holds) // 20)]:
+        _, p = min(pos, key=lambda r: abs(r[0] - t))
+        assert np.hypot(h.x - p.x, h.y - p.y) < 0.3 and abs(h.z - p.z) < 0.3
+        assert h.type_mask == 2552 and h.coordinate_frame == mav.MAV_FRAME_LOCAL_NED
+    # tracked for the 15 s handover: about 100 attitude setpoints a second
+    n_track = len([t for t in att if t_off1 < t < t_pos])
+    assert n_track >= 0.9 * (t_pos - t_off1) * cfg.mavlink.setpoint_rate_hz, n_track
+
+    # 3. the ground truth: OFFBOARD only when the pilot selected it, the object tracked in the first handover
+    gt = _ground_truth(gt_path)
+    modes = [gt[0]["mode"]] + [r["mode"] for a, r in zip(gt, gt[1:]) if r["mode"] != a["mode"]]
+    i = modes.index("OFFBOARD")
+    assert modes[i:i + 3] == ["OFFBOARD", "POSCTL", "OFFBOARD"], modes
+    seg = [r for r in gt if r["mode"] == "POSCTL" and r["armed"] and r["t_s"] > 5.0]
+    assert seg and seg[-1]["t_s"] - seg[0]["t_s"] >= 3.5  # the pilot's 4 s, not cut short by the companion
+    first = []
+    for r in gt:
+        if r["mode"] == "OFFBOARD":
+            first.append(r)
+        elif first:
+            break
+    seen = [_in_image(r["cam_pos_w_m"], r["R_w_c"], r["object_pos_w_m"], cfg.camera) for r in first[100:]]
+    assert np.mean(seen) >= 0.9, np.mean(seen)
+    print(f"pilot mode: {n_track} tracking setpoints in {t_pos - t_off1:.1f} s; first hold "
+          f"{(holds[0][0] - t_pos) * 1e3:.1f} ms after the POSCTL heartbeat; object in image "
+          f"{100 * np.mean(seen):.1f} % of the first handover; modes {modes}")

@@ -1,0 +1,149 @@
+"""Pure parts of the runtime: hover-thrust estimator, autopilot-parameter checks, restart guard, state
+prediction, hold setpoints (hand-computed NED vectors)."""
+
+from __future__ import annotations
+
+import math
+import struct
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from slot_companion.config import load_config
+from slot_companion.geometry import euler_to_quat, quat_to_euler
+from slot_companion.mavlink.convert import SetpointRejected
+from slot_companion.mavlink.position_target import HOLD_TYPE_MASK, hold_target
+from slot_companion.runtime.autopilot_params import AutopilotParams, hover_seed, offboard_refusal, param_value
+from slot_companion.runtime.hover_thrust import HoverThrustEstimator
+from slot_companion.runtime.pipeline import VehicleState
+from slot_companion.runtime.restart_guard import flown_since_boot, mark_armed
+from slot_companion.runtime.telemetry import predict_state
+
+CFG = load_config([])
+G = CFG.vehicle.gravity_m_s2
+
+
+def _fly_point_mass(h_true: float, seed: float, seconds: float, rng, kp=4.0, kd=3.0, noise=0.05):
+    """A vertical point mass under the estimator's thrust map: T commanded (model hover 0.45, re-mapped by the
+    estimate) -> a_z = g (T / h_true - 1). Returns the estimator and the height trace (m)."""
+    est = HoverThrustEstimator(seed, CFG.hover_thrust, G)
+    z, vz, dt, zs = 1.5, 0.0, 0.01, []
+    for k in range(int(seconds / dt)):
+        t = k * dt
+        a_cmd = kp * (1.5 - z) - kd * vz
+        thrust = est.to_autopilot(CFG.vehicle.hover_thrust * (1.0 + a_cmd / G), CFG.vehicle.hover_thrust)
+        a = G * (thrust / h_true - 1.0)
+        vz += a * dt
+        z += vz * dt
+        est.update(t + dt, vz + rng.normal(0.0, noise * 0.1), thrust, z, in_air=True)
+        zs.append(z)
+    return est, np.asarray(zs)
+
+
+def test_hover_thrust_converges_from_a_seed_10_percent_off():
+    rng = np.random.default_rng(0)
+    est, zs = _fly_point_mass(h_true=0.45, seed=0.495, seconds=20.0, rng=rng)
+    assert abs(est.h - 0.45) / 0.45 < 0.02 and est.updates > 1000
+    assert np.max(np.abs(zs[-1000:] - 1.5)) < 0.1  # the last 10 s hover on the converged map
+
+
+def test_hover_thrust_is_clamped_and_frozen_where_it_must_be():
+    est = HoverThrustEstimator(0.45, CFG.hover_thrust, G)
+    for k in range(2000):  # no acceleration at T 0.9: h would be 0.9, clamped to seed (1 + band)
+        est.update(k * 0.01, 0.0, 0.9, 2.0, in_air=True)
+    assert est.h == pytest.approx(0.45 * (1 + CFG.hover_thrust.band))
+    on_ground = HoverThrustEstimator(0.45, CFG.hover_thrust, G)
+    for k in range(500):
+        on_ground.update(k * 0.01, 0.0, 0.2, 0.0, in_air=False)
+    assert on_ground.h == 0.45 and on_ground.updates == 0
+    hard = HoverThrustEstimator(0.45, CFG.hover_thrust, G)
+    for k in range(500):  # 5 m/s^2 up: beyond max_accel, no update
+        hard.update(k * 0.01, 5.0 * k * 0.01, 0.6, 2.0, in_air=True)
+    assert hard.h == 0.45 and hard.updates == 0
+    assert est.to_autopilot(2.0, 0.45) == 1.0 and est.to_autopilot(-1.0, 0.45) == 0.0
+    with pytest.raises(ValueError):
+        HoverThrustEstimator(1.2, CFG.hover_thrust, G)
+
+
+def test_param_values_decode_px4_bytewise_integers():
+    as_float = struct.unpack("<f", struct.pack("<i", 4))[0]  # PX4 sends INT32 4 as these bytes
+    assert param_value(SimpleNamespace(param_type=mav.MAV_PARAM_TYPE_INT32, param_value=as_float)) == 4.0
+    assert param_value(SimpleNamespace(param_type=mav.MAV_PARAM_TYPE_REAL32, param_value=0.45)) == pytest.approx(0.45)
+
+
+def test_offboard_refused_when_the_autopilot_is_laxer_than_the_limits():
+    fs = CFG.failsafe
+    ok = AutopilotParams(0.45, 1.0, 0)
+    assert offboard_refusal(ok, fs) is None
+    assert "COM_OF_LOSS_T 5 s" in offboard_refusal(AutopilotParams(0.45, 5.0, 0), fs)
+    assert "COM_OBL_RC_ACT 6" in offboard_refusal(AutopilotParams(0.45, 1.0, 6), fs)  # terminate
+    assert "COM_OBL_RC_ACT 3" in offboard_refusal(AutopilotParams(0.45, 1.0, 3), fs)  # return: not allowed here
+    assert "could not be read" in offboard_refusal(AutopilotParams(0.45, None, 0), fs)
+    assert hover_seed(AutopilotParams(0.52, 1.0, 0), 0.45) == 0.52
+    assert hover_seed(AutopilotParams(None, 1.0, 0), 0.45) == 0.45
+    assert hover_seed(AutopilotParams(0.0, 1.0, 0), 0.45) == 0.45  # implausible: the configured value
+
+
+def test_restart_guard_knows_a_boot_it_armed(tmp_path):
+    assert not flown_since_boot(tmp_path, 1, 1000.0)
+    mark_armed(tmp_path, 1, 1000.0)
+    assert flown_since_boot(tmp_path, 1, 1000.0 + 0.5)  # same boot, estimated again
+    assert not flown_since_boot(tmp_path, 1, 1000.0 + 30.0)  # the autopilot rebooted since
+    assert not flown_since_boot(tmp_path, 2, 1000.0)  # another vehicle
+    (tmp_path / "armed-boots.json").write_text("{not json")
+    assert not flown_since_boot(tmp_path, 1, 1000.0)
+
+
+def test_predict_state_carries_position_attitude_and_gimbal():
+    q = euler_to_quat(0.0, 0.0, 0.3)
+    st = VehicleState(10.0, np.array([1.0, 2.0, 1.5]), np.array([0.5, -1.0, 0.2]), q, np.array([0.0, 0.0, 0.5]),
+                      np.array([0.3]), np.array([0.2]))  # fmt: skip
+    p = predict_state(st, 0.04)
+    assert p.t_s == pytest.approx(10.04)
+    np.testing.assert_allclose(p.pos_w_m, [1.02, 1.96, 1.508])
+    assert quat_to_euler(p.q_wb)[2] == pytest.approx(0.3 + 0.02)
+    np.testing.assert_allclose(p.gimbal_angles_rad, [0.308])
+    assert predict_state(st, 5.0).t_s == pytest.approx(10.1)  # never further than MAX_PREDICT_S
+    assert predict_state(st, -1.0) is st
+
+
+def test_hold_target_in_ned_by_hand():
+    # ENU (east 1, north 2, up 1.5), facing north (ENU yaw +90 deg) -> NED (north 2, east 1, down -1.5), yaw 0
+    t = hold_target([1.0, 2.0, 1.5], math.pi / 2)
+    assert (t.x, t.y, t.z) == (2.0, 1.0, -1.5) and t.yaw == pytest.approx(0.0)
+    # facing east (ENU yaw 0) -> NED yaw +90 deg; facing south (ENU yaw -90 deg) -> NED yaw 180 deg
+    assert hold_target([0, 0, 1], 0.0).yaw == pytest.approx(math.pi / 2)
+    assert abs(hold_target([0, 0, 1], -math.pi / 2).yaw) == pytest.approx(math.pi)
+    assert t.type_mask == HOLD_TYPE_MASK == 0b0000_1001_1111_1000  # 2552: position + yaw only
+    for bad in ([math.nan, 0, 1], [0, 0, 1e9]):
+        with pytest.raises(SetpointRejected):
+            hold_target(bad, 0.0)
+    with pytest.raises(SetpointRejected):
+        hold_target([0, 0, 1], math.inf)
+
+
+def test_telemetry_sees_an_autopilot_reboot_and_forgets_the_old_state():
+    from slot_companion.runtime.telemetry import Telemetry
+
+    link = SimpleNamespace(autopilot=SimpleNamespace(known=True, system_id=1, component_id=1),
+                           to_local_time=lambda t: None)  # fmt: skip
+    tel = Telemetry(("tilt",), link, clock=lambda: 100.0)
+
+    def lpn(boot_ms):
+        return mav.MAVLink_local_position_ned_message(boot_ms, 1.0, 2.0, -1.5, 0.0, 0.0, 0.0)
+
+    for boot_ms in (50_000, 50_010, 50_020, 49_500):  # a small step back is jitter, not a reboot
+        m = lpn(boot_ms)
+        m._header = SimpleNamespace(srcSystem=1, srcComponent=1)
+        tel.on_message(m)
+    assert tel.reboots == 0 and tel.pos is not None
+    m = lpn(3_000)  # time_boot_ms went back 46.5 s: the autopilot rebooted
+    m._header = SimpleNamespace(srcSystem=1, srcComponent=1)
+    tel.on_message(m)
+    assert tel.reboots == 1 and tel.boot_ms == 3_000
+    other = lpn(60_000)
+    other._header = SimpleNamespace(srcSystem=1, srcComponent=154)  # not the autopilot's component
+    tel.on_message(other)
+    assert tel.boot_ms == 3_000
