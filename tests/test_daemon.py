@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mav
 from test_link import linked
 
 from sitl.runner import RunnerOptions, start_in_thread
@@ -57,40 +58,61 @@ class FakePipeline:
 
 
 @pytest.mark.asyncio
-async def test_setpoint_stream_keeps_rate_while_pipeline_blocks():
+async def test_setpoint_stream_keeps_rate_and_sends_only_fresh_output():
+    """50 ms solves: the stream keeps its rate with holds at the current pose (every output is more than 2
+    periods old when it comes); then fast solves: attitudes at the stream rate, each re-sent at most once."""
     cfg = load_config([])
     pipeline = FakePipeline(cfg, block_s=0.05, nan_every=3)
     async with linked() as (link, peer):
         peer.heartbeat()  # the autopilot says OFFBOARD: tracking setpoints may go out
+        peer.mav.send(mav.MAVLink_local_position_ned_message(1000, 2.0, 1.0, -1.5, 0.0, 0.0, 0.0))
+        peer.mav.send(mav.MAVLink_attitude_quaternion_message(1000, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
         await asyncio.sleep(0.05)
         d = CompanionDaemon(cfg, pipeline, link, start_mode="auto")
+        telemetry = asyncio.create_task(d._telemetry_task())
+        await asyncio.sleep(0.05)
+        peer.mav.send(mav.MAVLink_local_position_ned_message(1010, 2.0, 1.0, -1.5, 0.0, 0.0, 0.0))
+        peer.mav.send(mav.MAVLink_attitude_quaternion_message(1010, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        await asyncio.sleep(0.05)
         d.streamer.set_state("track")
         d.streamer.gimbal_owned = True  # as after DO_GIMBAL_MANAGER_CONFIGURE
         control = asyncio.create_task(d.control.run())
         stream = asyncio.create_task(d.streamer.run())
-        for _ in range(200):
-            if d.streamer.encoded is not None:
-                break
-            await asyncio.sleep(0.01)
         await asyncio.sleep(0.3)
-        n0, t0 = len(peer.of_type("SET_ATTITUDE_TARGET")), time.monotonic()
+
+        def sent():
+            return len(peer.of_type("SET_ATTITUDE_TARGET")), len(peer.of_type("SET_POSITION_TARGET_LOCAL_NED"))
+
+        (a0, h0), t0 = sent(), time.monotonic()
         await asyncio.sleep(1.5)
-        n1, t1 = len(peer.of_type("SET_ATTITUDE_TARGET")), time.monotonic()
-        control.cancel()
-        stream.cancel()
-    rate = (n1 - n0) / (t1 - t0)
-    assert 80.0 <= rate <= 110.0, rate  # mavlink.setpoint_rate_hz = 100 with 50 ms solves
-    c = d.counters
-    assert pipeline.steps < 45  # at most 20 solves per second ran ...
-    assert c.skipped_cycles > 100 and c.missed_deadlines >= c.cycles - 1  # ... and every one was late
-    assert c.setpoints_resent > 0.7 * c.setpoints_sent
+        (a1, h1), t1 = sent(), time.monotonic()
+        steps_slow, c = pipeline.steps, d.counters
+        slow = {"skipped": c.skipped_cycles, "missed": c.missed_deadlines, "cycles": c.cycles}
+        pipeline.block_s = 0.0
+        await asyncio.sleep(0.3)
+        resent0, (a2, h2), t2 = c.setpoints_resent, sent(), time.monotonic()
+        await asyncio.sleep(1.0)
+        resent3, (a3, h3), t3 = c.setpoints_resent, sent(), time.monotonic()
+        for task in (control, stream, telemetry):
+            task.cancel()
+    # slow solves: the stream holds its rate, with holds at the vehicle's pose (NED 2, 1, -1.5), no attitudes
+    assert 80.0 <= ((a1 - a0) + (h1 - h0)) / (t1 - t0) <= 110.0
+    assert a1 - a0 == 0 and h1 - h0 > 100
+    hold = peer.of_type("SET_POSITION_TARGET_LOCAL_NED")[-1]
+    assert (hold.x, hold.y, hold.z) == pytest.approx((2.0, 1.0, -1.5)) and hold.type_mask == 2552
+    assert steps_slow < 45  # at most 20 solves per second ran ...
+    assert slow["skipped"] > 100 and slow["missed"] >= slow["cycles"] - 1  # ... and every one was late
+    # fast solves: attitudes at the stream rate, a third of the cycles' setpoints refused (NaN thrust) ...
+    att_rate = (a3 - a2) / (t3 - t2)
+    assert 50.0 <= att_rate <= 110.0 and h3 - h2 < 0.5 * (a3 - a2), (att_rate, h3 - h2)
+    assert resent3 - resent0 <= 0.5 * (a3 - a2)  # ... each attitude on the wire at most 2 periods
     assert c.rejected_setpoints > 0  # the NaN-thrust setpoints were refused ...
-    sent = peer.of_type("SET_ATTITUDE_TARGET")
-    assert all(math.isfinite(m.thrust) and m.type_mask == 7 for m in sent)  # ... and never sent
+    att = peer.of_type("SET_ATTITUDE_TARGET")
+    assert all(math.isfinite(m.thrust) and m.type_mask == 7 for m in att)  # ... and never sent
     gimbal = peer.of_type("GIMBAL_MANAGER_SET_PITCHYAW")
     assert gimbal and gimbal[-1].pitch == pytest.approx(-0.3)  # pitch = -tilt
     gaps_ms = np.asarray(c.gap_ms)  # the machine may be loaded: no bound on the single worst gap
-    assert gaps_ms.size > 100 and 8.0 < np.median(gaps_ms) < 12.0 and np.percentile(gaps_ms, 90) < 25.0
+    assert gaps_ms.size > 200 and 8.0 < np.median(gaps_ms) < 12.0 and np.percentile(gaps_ms, 90) < 25.0
 
 
 # ------------------------------------------------------------------------------------------ missions

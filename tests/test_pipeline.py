@@ -122,9 +122,13 @@ def test_a_frame_with_the_object_starts_tracking_and_ot_mpc_failure_shifts_the_p
     obj = out.status["object"]
     assert np.linalg.norm(np.array(obj["p_w_m"]) - [0.0, 0.0, 0.1]) < 0.05
     assert obj["tr_p_m2"] < 3.0 * CFG.object_estimator.initial_var_m2
-    assert out.status["ot_mpc"]["status"] == "ok" and out.status["view_planner"]["feasible"] in (True, False)
+    assert out.status["ot_mpc"]["status"] == "ok" and out.status["view_planner"] == {}  # no views planned yet ...
     assert out.status["vo"] is not None and out.status["frame"]["t_s"] == 0.0
     _check_bounds(out.setpoint)
+    assert pipe.view_request_pending and pipe.plan_views() and not pipe.view_request_pending  # ... its own slot
+    out = pipe.step(CycleInputs(0.5 * DT, _state(0.5 * DT, pos, tilt=tilt), None))
+    assert out.status["view_planned"] and out.status["view_planner"]["feasible"] in (True, False)
+    assert not pipe.plan_views()  # the next request comes a view-planner period later
     # OT-MPC fails: the previous path shifted, then a position hold; the low level keeps flying
     real = pipe.ot_mpc.solve
     monkeypatch.setattr(pipe.ot_mpc, "solve",

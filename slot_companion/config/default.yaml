@@ -161,6 +161,8 @@ runtime:
   state_dir: .slot-companion      # flight markers (refuse to re-arm a vehicle flown since boot) [chosen: interface]
   solve_time_s: 0.004             # s, expected solve time added to the state's age when predicting it forward
                                   # [measured here: bench cycle median 3.7 ms]
+  perception_latency_s: 0.01      # s, lockstep's model of the perception worker: frame -> snapshot in the control
+                                  # cycle [measured here: bench perception median 3.4-3.7 ms, one control period]
 
 mavlink:
   url: "udpin:0.0.0.0:14540"      # pymavlink connection string; PX4 SITL's offboard port [chosen: interface]

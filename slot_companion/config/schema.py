@@ -262,6 +262,7 @@ class RuntimeConfig(_Section):
     start_mode: Literal["pilot", "auto"]
     state_dir: str
     solve_time_s: NonNeg
+    perception_latency_s: NonNeg
 
     @model_validator(mode="after")
     def _check(self) -> RuntimeConfig:

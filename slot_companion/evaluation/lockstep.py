@@ -5,10 +5,14 @@
 - ``sitl.vehicle.SimVehicle`` (rigid body + rotors at the airframe's physics rate, PX4-like
   autopilot and gimbal) starts armed and hovering (``in_air=True``) at the scenario's start
   position and heading, at ``runtime.flight_altitude_m``, gimbal at 0;
+- every 1 / ``camera.rate_hz`` a frame rendered by ``sitl.camera`` from the TRUE camera pose (RGB +
+  depth + intrinsics, no pose: the pipeline never sees ground truth) goes to the perception stage
+  (:meth:`Pipeline.perceive`, as the daemon's perception worker does); its snapshot reaches the control
+  cycle ``runtime.perception_latency_s`` later on the simulated clock (the worker's latency, modelled:
+  same seed, same result, whatever the wall clock);
 - every control period (1 / ``runtime.control_rate_hz``) the vehicle state (the autopilot's
-  estimate; here its true state, as PX4's EKF would give it) and, every 1 / ``camera.rate_hz``, a
-  frame rendered by ``sitl.camera`` from the TRUE camera pose go to :class:`Pipeline.step` as a
-  :class:`Frame` (RGB + depth + intrinsics, no pose): the pipeline never sees ground truth;
+  estimate; here its true state, as PX4's EKF would give it) and the snapshots that have arrived go
+  to :class:`Pipeline.step`;
 - the setpoint goes to the autopilot as PX4 takes it: the first one, then OFFBOARD (PX4 refuses
   OFFBOARD without a setpoint stream), attitude + thrust (``runtime.setpoint_type: attitude``) or
   body rates + thrust (``body_rate``), gimbal angle targets;
@@ -133,7 +137,9 @@ def run_lockstep(
 
     cols = {k: [] for k in ("t", "p", "q", "p_cam", "obj", "in_image", "obj_est", "obj_pred", "tr_p", "dist", "mode",
                             "source", "thrust", "ot_status", "ot_ms", "ll_status", "ll_ms", "cycle_ms", "frame", "vo_p",
-                            "vo_lost", "render_ms", "planned", "view_feasible")}  # fmt: skip
+                            "vo_lost", "p_cam_vo", "render_ms", "perceive_ms", "view_ms", "planned",
+                            "view_feasible")}  # fmt: skip
+    pending: list = []  # (t available, snapshot, true camera position at its frame) in frame order
     log = open(log_path, "w") if log_path is not None else None  # noqa: SIM115 - closed in finally
     exit_status, message = ExitStatus.COMPLETED, f"flew {duration:.1f} s"
     offboard = False
@@ -149,16 +155,24 @@ def run_lockstep(
                                              "camera_rate_hz": config.camera.rate_hz}}) + "\n")  # fmt: skip
         for k in range(n_steps):
             t = k * dt
-            frame, render_ms = None, None
+            render_ms = perceive_ms = None
+            state = _vehicle_state(veh)
             if t >= next_frame_t - 1e-9:
                 r0 = time.perf_counter()
                 rgb, depth = cam.render(veh.cam_pos_w_m, veh.R_w_c, t)
                 render_ms = (time.perf_counter() - r0) * 1e3
-                frame = Frame(t, intr, rgb, depth)
+                snap = pipe.perceive(Frame(t, intr, rgb, depth), state)
+                perceive_ms = (time.perf_counter() - r0) * 1e3 - render_ms
+                if snap is not None:
+                    pending.append((t + rt.perception_latency_s, snap, veh.cam_pos_w_m.copy()))
                 next_frame_t += frame_dt
+            arrived = [e for e in pending if e[0] <= t + 1e-9]
+            pending = pending[len(arrived):]
             c0 = time.perf_counter()
-            out = pipe.step(CycleInputs(t, _vehicle_state(veh), frame))
+            out = pipe.step(CycleInputs(t, state, perception=tuple(e[1] for e in arrived)))
             cycle_ms = (time.perf_counter() - c0) * 1e3
+            v0 = time.perf_counter()
+            view_ms = (time.perf_counter() - v0) * 1e3 if pipe.plan_views() else None  # its own slot
             sp, stt = out.setpoint, out.status
             last_status = stt
             if sp is not None:
@@ -193,7 +207,9 @@ def run_lockstep(
                 "ot_status": ot.get("status"), "ot_ms": ot.get("solve_ms"), "ll_status": ll.get("status"),
                 "ll_ms": ll.get("solve_ms"), "cycle_ms": cycle_ms, "frame": fr is not None,
                 "vo_p": vo.get("p_w_m") if fr is not None and vo else None,
-                "vo_lost": bool(vo.get("lost")) if fr is not None and vo else None, "render_ms": render_ms,
+                "vo_lost": bool(vo.get("lost")) if fr is not None and vo else None,
+                "p_cam_vo": arrived[-1][2] if arrived else None, "render_ms": render_ms, "perceive_ms": perceive_ms,
+                "view_ms": view_ms,
                 "planned": bool(stt.get("view_planned")),
                 "view_feasible": (stt.get("view_planner") or {}).get("feasible") if stt.get("view_planned") else None,
             }  # fmt: skip
@@ -233,7 +249,8 @@ def run_lockstep(
             log.close()
     wall_s = time.perf_counter() - wall0
     series = {k: np.asarray(v, dtype=object if k in ("mode", "source", "ot_status", "ll_status", "vo_p", "vo_lost",
-                                                     "view_feasible", "ot_ms", "ll_ms", "render_ms") else float)
+                                                     "p_cam_vo", "view_feasible", "ot_ms", "ll_ms", "render_ms",
+                                                     "perceive_ms", "view_ms") else float)
               for k, v in cols.items()}  # fmt: skip
     metrics = _metrics(series, config, last_status, sc.name, duration, wall_s, build_s,
                        (oc.d_min_m, oc.d_max_m))  # fmt: skip
@@ -309,6 +326,8 @@ def _metrics(s: dict, config: Config, last_status: dict, name: str, duration: fl
         "wall_per_sim_s": _r(wall_s / max(t[-1] + 1.0 / config.runtime.control_rate_hz, 1e-9), 3) if n else None,
         "cycle": _timing(cyc), "cycle_with_frame": _timing(cyc[frames]), "cycle_without_frame": _timing(cyc[~frames]),
         "render": _timing([x / 1e3 for x in s["render_ms"] if x is not None]),
+        "perception": _timing([x / 1e3 for x in s["perceive_ms"] if x is not None]),
+        "view_planner_slot": _timing([x / 1e3 for x in s["view_ms"] if x is not None]),
     }  # fmt: skip
     return m
 
@@ -318,7 +337,7 @@ def _vo_metrics(s: dict) -> dict | None:
     if len(idx) < 3:
         return None
     est = np.array([s["vo_p"][i] for i in idx], float)
-    gt = s["p_cam"][idx]
+    gt = np.array([s["p_cam_vo"][i] for i in idx], float)  # the true camera at each estimate's frame
     tt = s["t"][idx]
     lost = np.array([bool(s["vo_lost"][i]) for i in idx])
     out = {"frames": len(idx), "lost_share": _r(lost.mean(), 3), "ate_m": _r(ate_rmse(est, gt), 4),

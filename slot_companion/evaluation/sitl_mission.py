@@ -136,6 +136,8 @@ def flight_log_summary(path: str | Path) -> dict:
     modes: dict[str, int] = {}
     cycle_ms, errors, summary = [], 0, None
     tr_p = []
+    series: dict[str, list] = {"state_age_ms": [], "state_predicted_ms": [], "frame_age_ms": [], "ot_mpc_ms": [],
+                               "low_level_ms": []}  # fmt: skip
     for r in records:
         kind = r.get("kind")
         if kind == "cycle":
@@ -144,6 +146,14 @@ def flight_log_summary(path: str | Path) -> dict:
                 errors += 1
                 continue
             sp, st = r.get("setpoint"), r.get("status") or {}
+            inp = r.get("inputs") or {}
+            ot_ms, ll_ms = (st.get("ot_mpc") or {}).get("solve_ms"), (st.get("low_level_plan") or {}).get("solve_ms")
+            for key, v_s in (("state_age_ms", inp.get("state_age_s")), ("frame_age_ms", inp.get("frame_age_s")),
+                             ("state_predicted_ms", inp.get("state_predicted_s")),
+                             ("ot_mpc_ms", None if ot_ms is None else ot_ms / 1e3),
+                             ("low_level_ms", None if ll_ms is None else ll_ms / 1e3)):  # all in s here
+                if v_s is not None:
+                    series[key].append(v_s)
             if sp is not None:
                 sources[sp["source"]] = sources.get(sp["source"], 0) + 1
             m = st.get("mode")
@@ -158,6 +168,9 @@ def flight_log_summary(path: str | Path) -> dict:
            "complete": summary is not None}  # fmt: skip
     if finite_s:
         out["cycle_ms"] = timing_summary(finite_s)
+    for key, samples in series.items():  # ages at each solve (s) and the planners' solve times, as ms summaries
+        if samples:
+            out[key] = timing_summary(samples)
     if tr_p:
         out["tracking_tr_p_m2_mean"] = float(np.mean(tr_p))
     return out
@@ -195,9 +208,11 @@ def fly(
     summary: dict = {"result": result.status, "reason": result.reason, "wall_s": round(time.monotonic() - t0, 1),
                      "flight_log": log_path, "ground_truth_log": str(gt_path), "sitl_exit": sitl_rc,
                      "timings_s": result.timings, "daemon": {k: result.counters.get(k) for k in (
-                         "setpoint_rate_hz", "setpoints_sent", "setpoints_resent", "max_setpoint_gap_s",
-                         "setpoint_interval_ms", "cycles", "skipped_cycles", "missed_deadlines", "pipeline_errors",
-                         "rejected_setpoints", "frames", "cycle_ms")}}  # fmt: skip
+                         "setpoint_rate_hz", "setpoints_sent", "setpoints_resent", "hold_setpoints_sent",
+                         "stale_holds", "max_setpoint_gap_s", "setpoint_interval_ms", "cycles", "skipped_cycles",
+                         "missed_deadlines", "on_time_share", "control_slips", "loop_lag_ms", "pipeline_errors",
+                         "rejected_setpoints", "frames", "frames_skipped", "cycle_ms", "perception_ms",
+                         "view_planner_ms", "view_slots_deferred", "hover_thrust")}}  # fmt: skip
     try:
         summary["flight_log_summary"] = flight_log_summary(log_path)
         gt = ground_truth_summary(gt_path, config.camera)

@@ -51,6 +51,7 @@ class Counters:
     setpoints_resent: int = 0  # tracking sends of a setpoint already sent (its solve was late)
     hold_setpoints_sent: int = 0
     preemptions: int = 0  # tracking stopped by the streamer because the autopilot left OFFBOARD
+    stale_holds: int = 0  # holds sent in track because the newest planner output was too old
     frames: int = 0
     frames_skipped: int = 0  # frames replaced by a newer one before a cycle took them
     frame_stalls: int = 0
@@ -60,14 +61,24 @@ class Counters:
     vision_rejected: int = 0  # VO estimates not forwarded because they were not finite
     gimbal_lost: int = 0  # another controller took the gimbal
     max_setpoint_gap_s: float = 0.0
-    solve_ms: list = field(default_factory=list, repr=False)
+    solve_ms: list = field(default_factory=list, repr=False)  # control cycle durations
     gap_ms: list = field(default_factory=list, repr=False)  # intervals between setpoint sends while streaming
+    loop_lag_ms: list = field(default_factory=list, repr=False)  # control tick: actual - scheduled wake-up
+    perceive_ms: list = field(default_factory=list, repr=False)  # perception work per frame
+    view_ms: list = field(default_factory=list, repr=False)  # view-planner slots
+    view_slots_deferred: int = 0  # view plans put off to a later cycle (not enough time before the next tick)
+
+    _SERIES = {"solve_ms": "cycle_ms", "gap_ms": "setpoint_interval_ms", "loop_lag_ms": "loop_lag_ms",
+               "perceive_ms": "perception_ms", "view_ms": "view_planner_ms"}  # fmt: skip
 
     def as_dict(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("solve_ms", "gap_ms")}
-        for name, samples in (("cycle_ms", self.solve_ms), ("setpoint_interval_ms", self.gap_ms)):
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in self._SERIES}
+        for attr, name in self._SERIES.items():
+            samples = getattr(self, attr)
             if samples:
                 d[name] = timing_summary(np.asarray(samples) / 1e3)
+        if self.solve_ms:
+            d["on_time_share"] = round(1.0 - self.missed_deadlines / max(self.cycles, 1), 4)
         return d
 
 

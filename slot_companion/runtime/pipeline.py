@@ -46,7 +46,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from ..config import Config
@@ -54,18 +53,17 @@ from ..estimation.information_filter import EstimatorInputError, ObjectInformati
 from ..estimation.predictor import ConstantVelocityPredictor
 from ..geometry import gimbal_rotation, quat_to_euler, quat_to_rot
 from ..localization.state_source import NavState, select_nav_state
-from ..localization.visual_odometry import VisualOdometry, VoEstimate
-from ..perception.feature_map import FeatureMap
+from ..localization.visual_odometry import VoEstimate
 from ..perception.frames import Frame
-from ..perception.object_detector import ObjectMeasurement, ObjectPerception
 from ..planning.ot_mpc import OtMpc, vech
 from ..planning.pampc import Pampc
 from ..planning.result import PlanResult, PlanStatus
 from ..planning.sl_mpc import SlMpc
 from ..planning.view_planner import ViewPlanner
+from .perception_stage import PerceptionSnapshot, PerceptionStage
 from .supervisor import Setpoint, Supervisor, resample_rows
 
-__all__ = ["CycleInputs", "CycleOutputs", "Pipeline", "Setpoint", "VehicleState"]
+__all__ = ["CycleInputs", "CycleOutputs", "PerceptionSnapshot", "Pipeline", "Setpoint", "VehicleState"]
 
 #: rad/s, azimuth sweep of the camera while searching for the object (a full turn in ~16 s)
 SEARCH_SWEEP_RAD_S = 0.4
@@ -90,15 +88,24 @@ class VehicleState:
 
 @dataclass(frozen=True)
 class CycleInputs:
+    """One cycle's inputs at ``t_s`` (s): the vehicle state and either the perception snapshots that became
+    available since the last cycle (the daemon's perception worker, lockstep's latency model) or a raw
+    ``frame`` to perceive inline first (a synchronous caller)."""
+
     t_s: float
     vehicle: VehicleState | None
-    frame: Frame | None
+    frame: Frame | None = None
+    perception: tuple[PerceptionSnapshot, ...] = ()
 
 
 @dataclass(frozen=True)
 class CycleOutputs:
+    """The setpoint for ``t_s``, the pipeline's status, and ``ahead``: the same plan's setpoints one and two
+    control periods later (time-shifted; empty when the setpoint is a fallback)."""
+
     setpoint: Setpoint | None
     status: dict
+    ahead: tuple[Setpoint, ...] = ()
 
 
 def _f(x) -> float | None:
@@ -129,8 +136,7 @@ class Pipeline:
         self.cfg = config
         self.axes = config.gimbal.axes
         self.n_g = config.gimbal.n_g
-        self.perception = ObjectPerception.from_config(config)
-        self.feature_map = FeatureMap.from_config(config.perception)
+        self.perception = PerceptionStage(config)
         self.ot_mpc = OtMpc(config)
         self._rng = rng
         self._planner_clock = planner_clock or time.perf_counter
@@ -151,13 +157,16 @@ class Pipeline:
 
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> None:
-        """Forget everything learnt in flight (estimates, map, VO, warm starts, fallbacks)."""
+        """Forget everything learnt in flight (perception: map, VO; and :meth:`reset_control`)."""
+        self.perception.reset()
+        self.reset_control()
+
+    def reset_control(self) -> None:
+        """Forget the control side: object estimates, warm starts, fallbacks (a new handover). The perception
+        stage is left alone: it may be running in another thread."""
         oe = self.cfg.object_estimator
         self.filter = ObjectInformationFilter(oe)
         self.predictor = ConstantVelocityPredictor(oe)
-        self.feature_map.clear()
-        self.perception.detector.reset()
-        self.vo = VisualOdometry.from_config(self.cfg)
         self.ot_mpc.reset()
         self.low_level.reset()
         rng = self._rng if self._rng is not None else np.random.default_rng(self.cfg.view_planner.seed)
@@ -165,11 +174,14 @@ class Pipeline:
         self.supervisor.reset()
         self._t_prev: float | None = None
         self._last_good: VehicleState | None = None
-        self._vo_started = False
         self._vo_est: VoEstimate | None = None
+        self._features_w_m = np.zeros((0, 3))
         self._path: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, path (N+1,3), vel (N+1,3))
         self._ot_failures = 0
         self._views: tuple[float, np.ndarray] | None = None  # (t_plan, views (N+1, 3) for k = 0..N)
+        self._view_request: tuple | None = None  # (t, view0, path, obj, features) for plan_views
+        self._view_asked_t: float | None = None
+        self._view_done = False  # a plan finished since the last step (reported as view_planned)
         self._view_info: dict = {}
         self._mode = "search"
         self._hold: tuple[float, np.ndarray, float] | None = None  # (t_start, hold position, sweep azimuth 0)
@@ -217,8 +229,11 @@ class Pipeline:
         self.predictor.predict(dt)
 
         R_w_c = quat_to_rot(st.q_wb) @ gimbal_rotation(st.gimbal_angles_rad, self.axes)
-        if inputs.frame is not None:
-            status["frame"] = self._process_frame(inputs.frame, st, R_w_c)
+        snaps = inputs.perception
+        if inputs.frame is not None:  # a synchronous caller: perceive it here, at this state
+            snaps = (*snaps, self.perception.process(inputs.frame, st.pos_w_m, st.q_wb, st.gimbal_angles_rad))
+        for snap in snaps:
+            status["frame"] = self._fuse(snap)
 
         auto = NavState(st.t_s, st.pos_w_m, st.vel_w_m_s, st.q_wb)
         nav = select_nav_state(self.cfg.runtime.state_source, t, auto, self._vo_est, self.cfg.failsafe.state_timeout_s)
@@ -264,7 +279,11 @@ class Pipeline:
         sp = self.supervisor.from_plan(t, res, self.low_level_name, self.low_level.dt_s, yaw, st.gimbal_angles_rad)
         status["low_level_plan"] = _plan_status(res)
         status["setpoint_clipped"] = bool(res.extras.get("setpoint_clipped", False)) if res.usable else None
-        return CycleOutputs(sp, self._status(status))
+        ahead = ()
+        if sp.source == self.low_level_name:  # a fresh plan: its next stages, for a late next cycle
+            period = 1.0 / self.cfg.runtime.control_rate_hz
+            ahead = self.supervisor.ahead(t, (period, 2 * period), yaw, st.gimbal_angles_rad)
+        return CycleOutputs(sp, self._status(status), ahead)
 
     # ------------------------------------------------------------------ stages
     def _checked_state(self, v: VehicleState) -> VehicleState | None:
@@ -291,42 +310,29 @@ class Pipeline:
             return None
         return self.supervisor.hover(t, float(quat_to_euler(st.q_wb)[2]), st.gimbal_angles_rad, reason=reason)
 
-    def _process_frame(self, frame: Frame, st: VehicleState, R_w_c: np.ndarray) -> dict:
-        """Object measurement -> estimators; VO; feature map. Returns the frame's status."""
+    def perceive(self, frame: Frame, state: VehicleState) -> PerceptionSnapshot | None:
+        """The perception stage on ``frame`` at ``state`` (the vehicle at the frame); None for a malformed
+        state. For a worker that runs perception beside the control cycle."""
+        st = self._checked_state(state)
+        if st is None:
+            return None
+        return self.perception.process(frame, st.pos_w_m, st.q_wb, st.gimbal_angles_rad)
+
+    def _fuse(self, snap: PerceptionSnapshot) -> dict:
+        """A perception snapshot -> object estimators, VO estimate, feature map. Returns the frame's status."""
         self._counts["frames"] += 1
-        info: dict = {"t_s": _f(frame.t_s), "detected": False, "fused": False}
-        meas: ObjectMeasurement | None = None
-        try:
-            meas = self.perception.measure(frame, R_w_c)
-        except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
-            self._counts["perception_errors"] += 1
-            info["error"] = f"object perception: {exc}"
-        if frame.depth_mm is not None:
-            try:
-                if not self._vo_started:
-                    self.vo.reset(frame.t_s, st.pos_w_m, R_w_c)
-                    self._vo_started = True
-                vo = self.vo.step(frame, R_w_c, exclude_boxes=() if meas is None else (meas.bbox_px,))
-                self._vo_est = vo
-                if not vo.lost and len(vo.points_w_m):
-                    pts = vo.points_w_m
-                    if self.cfg.runtime.state_source != "vision":  # the map lives in the frame the planners fly in
-                        pts = st.pos_w_m + ((pts - vo.p_w_m) @ vo.R_w_c) @ R_w_c.T
-                    self.feature_map.insert(pts, frame.t_s)
-            except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
-                self._counts["perception_errors"] += 1
-                info["error"] = f"visual odometry: {exc}"
-        if meas is None:
+        self._counts["perception_errors"] += snap.errors
+        info = dict(snap.info, fused=False, process_ms=_f(snap.process_s * 1e3))
+        if snap.vo is not None:
+            self._vo_est = snap.vo
+        self._features_w_m = snap.features_w_m
+        obs = snap.observation
+        if obs is None:
             return info
         self._counts["detections"] += 1
-        info["detected"] = True
-        info["range_m"] = _f(meas.range_m)
-        vo = self._vo_est
-        use_vo = self.cfg.runtime.state_source == "vision" and vo is not None and not vo.lost and vo.t_s == frame.t_s
-        p_cam = vo.p_w_m if use_vo else st.pos_w_m
         try:
-            ok = self.filter.update(meas.z_c_m, meas.V_c_m2, R_w_c, p_cam)
-            self.predictor.update(meas.z_c_m, meas.V_c_m2, R_w_c, p_cam)
+            ok = self.filter.update(obs.z_c_m, obs.V_c_m2, obs.R_w_c, obs.p_cam_w_m)
+            self.predictor.update(obs.z_c_m, obs.V_c_m2, obs.R_w_c, obs.p_cam_w_m)
         except EstimatorInputError as exc:
             self._counts["perception_errors"] += 1
             info["error"] = f"object estimator: {exc}"
@@ -362,30 +368,50 @@ class Pipeline:
         return path, vel
 
     def _planned_views(self, t: float, view0: np.ndarray, path: np.ndarray, obj: np.ndarray, status: dict):
-        """View sequence c_k* (N+1, 3) for k = 0..N at SL-MPC's dt (``path``, ``obj`` at that dt too):
-        planned at ``runtime.view_planner_rate_hz``, shifted by the elapsed time in between."""
+        """View sequence c_k* (N+1, 3) for k = 0..N at SL-MPC's dt (``path``, ``obj`` at that dt too): the
+        newest plan of :meth:`plan_views`, shifted by the time since it was requested; looking at the object
+        until the first plan. Requests a new plan every 1 / ``runtime.view_planner_rate_hz``."""
         N, dt = self.low_level.N, self.low_level.dt_s
-        if self._views is None or t - self._views[0] >= self.plan_period_s - 1e-9:
-            feats = self.feature_map.points_w_m()
-            try:
-                seq = self.view_planner.plan(view0, path[1:], feats, obj[1:])
-                self._views = (t, np.vstack([view0 / np.linalg.norm(view0), seq.views_w]))
-                self._counts["view_plans"] += 1
-                self._counts["view_infeasible"] += not seq.feasible
-                self._view_info = {"feasible": bool(seq.feasible), "samples": int(seq.samples),
-                                   "min_trace": _f(np.min(seq.traces)), "features": int(len(feats)),
-                                   "elapsed_ms": _f(seq.elapsed_s * 1e3)}  # fmt: skip
-                status["view_planned"] = True
-            except ValueError as exc:  # degenerate input: look at the object
-                self._view_info = {"error": str(exc)}
-                self._views = (t, _unit_rows(obj - path))
+        if self._view_asked_t is None or t - self._view_asked_t >= self.plan_period_s - 1e-9:
+            self._view_request = (t, np.array(view0, float), np.array(path, float), np.array(obj, float),
+                                  self._features_w_m)  # fmt: skip
+            self._view_asked_t = t
+        if self._view_done:
+            status["view_planned"], self._view_done = True, False
         status["view_planner"] = dict(self._view_info)
+        if self._views is None:
+            return _unit_rows(obj - path)
         t0, views = self._views
         return _unit_rows(resample_rows(views, t0, dt, t, N + 1, dt))
 
+    @property
+    def view_request_pending(self) -> bool:
+        return self._view_request is not None
+
+    def plan_views(self) -> bool:
+        """Plan the pending view request (the view planner's own slot: call it between control cycles, from
+        the thread that runs :meth:`step`). False when nothing was pending."""
+        req, self._view_request = self._view_request, None
+        if req is None:
+            return False
+        t, view0, path, obj, feats = req
+        try:
+            seq = self.view_planner.plan(view0, path[1:], feats, obj[1:])
+            self._views = (t, np.vstack([view0 / np.linalg.norm(view0), seq.views_w]))
+            self._counts["view_plans"] += 1
+            self._counts["view_infeasible"] += not seq.feasible
+            self._view_info = {"feasible": bool(seq.feasible), "samples": int(seq.samples),
+                               "min_trace": _f(np.min(seq.traces)), "features": int(len(feats)),
+                               "elapsed_ms": _f(seq.elapsed_s * 1e3)}  # fmt: skip
+        except ValueError as exc:  # degenerate input: look at the object
+            self._view_info = {"error": str(exc)}
+            self._views = (t, _unit_rows(obj - path))
+        self._view_done = True
+        return True
+
     def _on_mode_change(self, mode: str) -> None:
         self._hold = None
-        self._views = None
+        self._views = self._view_request = self._view_asked_t = None
         if mode == "track":
             self.ot_mpc.reset()
 
@@ -432,7 +458,7 @@ class Pipeline:
             "p_w_m": _lst(vo.p_w_m), "pos_std_m": _f(math.sqrt(max(np.linalg.eigvalsh(vo.cov_6[:3, :3])[-1], 0.0))),
             "reset_counter": int(vo.reset_counter),
         }  # fmt: skip
-        status["feature_map_size"] = len(self.feature_map)
+        status["feature_map_size"] = len(self._features_w_m)
         status["supervisor"] = self.supervisor.counts.as_dict()
         status["counts"] = dict(self._counts)
         return status

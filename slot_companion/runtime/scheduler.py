@@ -1,7 +1,10 @@
 """Control scheduling: the camera intake and the control loop that runs ``Pipeline.step`` in one worker thread.
 
-- Camera: ``FrameSource.read`` in its own thread keeps only the newest frame (SITL frames carry the
-  simulator's clock and are mapped through TIMESYNC like telemetry; other sources use our clock).
+- Perception at the camera rate, in its own thread, off the control path: ``FrameSource.read`` then
+  ``pipeline.perceive`` (detector, VO, feature map) with the newest vehicle state -> an immutable
+  :class:`~.perception_stage.PerceptionSnapshot` stamped with the frame time (SITL frames carry the
+  simulator's clock and are mapped through TIMESYNC like telemetry; other sources use our clock). The
+  control cycle takes the snapshots that arrived since the last cycle; it never waits for a frame.
 - Control at ``runtime.control_rate_hz``: each tick plans for ``t_plan`` = now + ``runtime.solve_time_s``
   (when its output reaches the wire): it hands the newest vehicle state, predicted forward by its age plus
   the solve time (:func:`~.telemetry.predict_state`), and the frame that arrived since the last cycle to
@@ -11,6 +14,8 @@
   setpoint, status, time) goes to the flight log from the worker. The output is offered to the streamer;
   with ``runtime.state_source: vision`` each new VO estimate goes to the autopilot as ODOMETRY +
   VISION_POSITION_ESTIMATE.
+- The view planner in its own slot: after a control cycle, in the same worker, when the time left before
+  the next tick exceeds ``view_planner.time_budget_s`` (:meth:`ControlLoop._schedule_view_slot`).
 """
 
 from __future__ import annotations
@@ -21,16 +26,19 @@ import logging
 import math
 import time
 import traceback
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 from ..mavlink.vision_messages import vo_messages
-from ..perception.frames import Frame, FrameCorrupt, FrameSourceClosed, FrameStalled
+from ..perception.frames import FrameCorrupt, FrameSourceClosed, FrameStalled
 from .flight_log import jsonable
 from .pipeline import CycleInputs, CycleOutputs
 from .telemetry import autopilot_time_to_local, predict_state
 
 log = logging.getLogger(__name__)
+
+VIEW_SLOT_MARGIN_S = 0.001  # s of slack kept beyond the view planner's budget before the next control tick
 
 
 class ControlLoop:
@@ -44,8 +52,9 @@ class ControlLoop:
         self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pipeline")
         self.solve: asyncio.Future | None = None
         self.solve_started_t = -math.inf  # when the running (or last) cycle was handed to the worker
-        self.frame: Frame | None = None
+        self.snapshots: deque = deque(maxlen=8)  # perception snapshots not yet taken by a cycle
         self.last_tick = -math.inf
+        self.next_tick_t = math.inf  # when the control loop wakes next
         self.last_output_t = -math.inf  # when the last cycle without a pipeline error ended
         self.last_status: dict = {}
         self.consecutive_errors = 0
@@ -55,13 +64,13 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ camera
     async def camera(self) -> None:
+        """Read frames and perceive each in the ``perception`` thread; publish the snapshots."""
         loop = asyncio.get_running_loop()
-        reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="camera")
-        timeout = self.cfg.perception.frame_timeout_s
+        worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception")
         try:
             while True:
                 try:
-                    frame = await loop.run_in_executor(reader, self.frame_source.read, timeout)
+                    snap = await loop.run_in_executor(worker, self._read_and_perceive)
                 except FrameStalled:
                     self.counters.frame_stalls += 1
                     continue
@@ -73,15 +82,28 @@ class ControlLoop:
                     (log.warning if self.link.autopilot.known else log.debug)("camera: %s", exc)
                     await asyncio.sleep(1.0)
                     continue
-                if self.frame_clock == "autopilot":
-                    t = autopilot_time_to_local(self.link, frame.t_s, self.clock(), max_early_s=1.0)
-                    frame = dataclasses.replace(frame, t_s=t)
-                self.counters.frames += 1
-                if self.frame is not None:
+                if snap is None:
+                    continue
+                if len(self.snapshots) == self.snapshots.maxlen:
                     self.counters.frames_skipped += 1
-                self.frame = frame
+                self.snapshots.append(snap)
         finally:
-            reader.shutdown(wait=False, cancel_futures=True)
+            worker.shutdown(wait=False, cancel_futures=True)
+
+    def _read_and_perceive(self):
+        """In the perception thread: the next frame (on our clock) -> a snapshot; None without a vehicle state."""
+        frame = self.frame_source.read(self.cfg.perception.frame_timeout_s)
+        if self.frame_clock == "autopilot":
+            t = autopilot_time_to_local(self.link, frame.t_s, self.clock(), max_early_s=1.0)
+            frame = dataclasses.replace(frame, t_s=t)
+        self.counters.frames += 1
+        state = self.telemetry.vehicle_state()
+        if state is None:
+            return None
+        snap = self.pipeline.perceive(frame, state)
+        if snap is not None:
+            self.counters.perceive_ms.append(snap.process_s * 1e3)
+        return snap
 
     # ------------------------------------------------------------------ control
     async def run(self) -> None:
@@ -90,11 +112,14 @@ class ControlLoop:
         next_t = self.clock()
         while True:
             now = self.clock()
+            if len(self.counters.loop_lag_ms) < 500_000:
+                self.counters.loop_lag_ms.append((now - next_t) * 1e3)  # scheduled vs actual wake-up
             self.last_tick = now
             if self.solve is not None and not self.solve.done():
                 self.counters.skipped_cycles += 1
             else:
-                frame, self.frame = self.frame, None
+                snaps = tuple(self.snapshots)
+                self.snapshots.clear()
                 state = self.telemetry.vehicle_state()
                 t_plan = now + self.cfg.runtime.solve_time_s  # the instant this cycle's output reaches the wire
                 ages = None
@@ -102,7 +127,7 @@ class ControlLoop:
                     stamp = state.t_s
                     state = predict_state(state, t_plan - stamp)
                     ages = (now - stamp, state.t_s - stamp)  # measured age, prediction (s)
-                inputs = CycleInputs(t_plan, state, frame)
+                inputs = CycleInputs(t_plan, state, perception=snaps)
                 self.cycle_index += 1
                 self.solve_started_t = now
                 self.solve = loop.run_in_executor(self.worker, self._cycle, self.cycle_index, inputs, ages,
@@ -114,6 +139,7 @@ class ControlLoop:
                 self.counters.control_slips += 1
                 next_t = self.clock()
                 delay = 0.0
+            self.next_tick_t = next_t
             await asyncio.sleep(max(0.0, delay))
 
     def hung_s(self) -> float:
@@ -207,9 +233,29 @@ class ControlLoop:
             c.vision_sent += 1
         if out.setpoint is None:
             return
-        why = self.streamer.offer(index, out.setpoint)
+        why = self.streamer.offer(index, out.setpoint, out.ahead)
         if why is not None and c.rejected_setpoints <= 3:
             log.warning("setpoint refused: %s", why)
+        self._schedule_view_slot()
+
+    def _schedule_view_slot(self) -> None:
+        """The view planner's own slot: right after a control cycle, in the same worker, when the time left
+        before the next tick exceeds its budget (else at a later cycle), so that it never delays a cycle."""
+        if not getattr(self.pipeline, "view_request_pending", False):
+            return
+        if self.next_tick_t - self.clock() < self.cfg.view_planner.time_budget_s + VIEW_SLOT_MARGIN_S:
+            self.counters.view_slots_deferred += 1
+            return
+        self.worker.submit(self._plan_views)
+
+    def _plan_views(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            if self.pipeline.plan_views():
+                self.counters.view_ms.append((time.perf_counter() - t0) * 1e3)
+        except Exception as exc:  # a planner bug must not take the service down: the views stay shifted
+            self.counters.pipeline_errors += 1
+            log.error("view planner failed: %s", exc)
 
     def close(self) -> None:
         self.worker.shutdown(wait=False, cancel_futures=True)
@@ -219,11 +265,12 @@ def _summary(inputs: CycleInputs, t0: float, ages: tuple[float, float] | None) -
     """A compact, JSON-able summary of one cycle's inputs (times relative to the daemon's start): the state
     as predicted, its measured age at the cycle (s) and how far it was predicted (s)."""
     v = inputs.vehicle
-    out: dict = {"frame_t_s": None if inputs.frame is None else inputs.frame.t_s - t0}
+    newest = inputs.perception[-1] if inputs.perception else None
+    out: dict = {"frame_t_s": None if newest is None else newest.t_s - t0,
+                 "frame_age_s": None if newest is None else inputs.t_s - newest.t_s}  # fmt: skip
     if v is not None:
         out["state"] = {"t_s": v.t_s - t0, "pos_w_m": v.pos_w_m, "vel_w_m_s": v.vel_w_m_s, "q_wb": v.q_wb,
                         "gimbal_rad": v.gimbal_angles_rad}  # fmt: skip
         if ages is not None:
             out["state_age_s"], out["state_predicted_s"] = ages
-        out["frame_age_s"] = None if inputs.frame is None else inputs.t_s - inputs.frame.t_s
     return jsonable(out)

@@ -6,9 +6,12 @@ States:
   follows the vehicle (PX4 ignores these setpoints there, and their stream lets the pilot select OFFBOARD);
   in OFFBOARD it is frozen, so the autopilot holds there on its own estimate.
 - ``track``: the newest planner output as SET_ATTITUDE_TARGET (type_mask 7 or 128) and, while the
-  companion owns the gimbal, GIMBAL_MANAGER_SET_PITCHYAW. Sent only while the autopilot's last heartbeat
-  says OFFBOARD: the first send after a mode change away from OFFBOARD is a hold at the current pose, and
-  the streamer stays in ``hold`` (``preemptions`` counts these switches).
+  companion owns the gimbal, GIMBAL_MANAGER_SET_PITCHYAW. Only fresh output goes on the wire: the newest
+  cycle's setpoint, or the same plan's next stages once their time has come (a late cycle); a stage stays
+  on the wire (re-sent) at most ``RESEND_PERIODS`` control periods. Beyond that the autopilot gets holds at
+  the current pose until a fresh output comes (``stale_holds``; the failsafe's stall rule acts if it
+  lasts). Sent only while the autopilot's last heartbeat says OFFBOARD: the first send after a mode change
+  away from OFFBOARD is a hold at the current pose, and the streamer stays in ``hold`` (``preemptions``).
 
 The thrust of a tracking setpoint is re-mapped through the online hover-thrust estimate before it is
 encoded. A setpoint that ``mavlink.convert`` refuses (non-finite, out of bounds) is never sent; the
@@ -29,6 +32,7 @@ from ..mavlink import convert
 from ..mavlink.position_target import hold_target, position_target_message
 
 STATES = ("off", "hold", "track")
+RESEND_PERIODS = 2.0  # control periods a plan stage may stay on the wire (re-sent) before it is stale
 
 
 class SetpointStreamer:
@@ -38,7 +42,7 @@ class SetpointStreamer:
         self.clock, self.t0, self.hover = clock, t0, hover
         self.state = "off"
         self.gimbal_owned = False
-        self.encoded: tuple[int, convert.AttitudeTarget, convert.GimbalPitchYaw] | None = None  # (cycle, ...)
+        self.plan: tuple | None = None  # (cycle, [(t_s, att, gim), ...]): the newest output and its next stages
         self.encoded_t = -math.inf  # when the last valid tracking setpoint was made
         self.sent_thrust: float | None = None  # the last collective thrust sent (autopilot's 0..1), or None
         self.hold = None  # the current hold's PositionTarget (NED)
@@ -59,29 +63,55 @@ class SetpointStreamer:
         if state == "off":
             self._last_send = None
         if state == "track" and self.state != "track":
-            self.encoded, self.encoded_t = None, -math.inf  # never a setpoint planned before this handover
+            self.plan, self.encoded_t = None, -math.inf  # never a setpoint planned before this handover
         self.state = state
 
     @property
     def streaming(self) -> bool:
         return self.state != "off"
 
-    def offer(self, index: int, sp) -> str | None:
-        """Encode a planner setpoint (``runtime.supervisor.Setpoint``) for tracking; why it was refused, or None."""
-        c, rt, fs = self.counters, self.cfg.runtime, self.cfg.failsafe
+    def offer(self, index: int, sp, ahead=()) -> str | None:
+        """Encode a planner setpoint (``runtime.supervisor.Setpoint``, for ``sp.t_s`` on our clock) and the
+        same plan's later stages ``ahead`` for tracking; why ``sp`` was refused, or None."""
+        try:
+            first = self._encode(sp)
+        except convert.SetpointRejected as exc:
+            self.counters.rejected_setpoints += 1
+            return str(exc)
+        plan = [(float(sp.t_s), *first)]
+        for later in ahead:
+            try:
+                plan.append((float(later.t_s), *self._encode(later)))
+            except convert.SetpointRejected:
+                break
+        self.plan = (index, plan)
+        self.encoded_t = self.clock()
+        return None
+
+    def _encode(self, sp) -> tuple:
+        rt, fs = self.cfg.runtime, self.cfg.failsafe
         thrust = sp.thrust_norm
         if self.hover is not None and math.isfinite(thrust):
             thrust = self.hover.to_autopilot(thrust, self.cfg.vehicle.hover_thrust)
-        try:
-            att = convert.attitude_target(_with_thrust(sp, thrust), rt.setpoint_type, fs.max_tilt_rad,
-                                          self.cfg.sl_mpc.body_rate_max_rad_s)  # fmt: skip
-            gim = convert.gimbal_pitchyaw(sp.gimbal_angles_rad, sp.gimbal_rates_rad_s, self.cfg.gimbal.joints)
-        except convert.SetpointRejected as exc:
-            c.rejected_setpoints += 1
-            return str(exc)
-        self.encoded = (index, att, gim)
-        self.encoded_t = self.clock()
-        return None
+        att = convert.attitude_target(_with_thrust(sp, thrust), rt.setpoint_type, fs.max_tilt_rad,
+                                      self.cfg.sl_mpc.body_rate_max_rad_s)  # fmt: skip
+        gim = convert.gimbal_pitchyaw(sp.gimbal_angles_rad, sp.gimbal_rates_rad_s, self.cfg.gimbal.joints)
+        return att, gim
+
+    def current(self) -> tuple | None:
+        """The plan entry for now: (key, att, gim), the latest stage whose time has come, or the first one; None
+        when the newest one is more than ``RESEND_PERIODS`` periods old (stale: no tracking setpoint)."""
+        if self.plan is None:
+            return None
+        index, plan = self.plan
+        now = self.clock()
+        period = 1.0 / self.cfg.runtime.control_rate_hz
+        k = 0
+        while k + 1 < len(plan) and plan[k + 1][0] <= now + 0.5 * period:
+            k += 1
+        if now - plan[k][0] > RESEND_PERIODS * period:
+            return None
+        return (index, k), plan[k][1], plan[k][2]
 
     # ------------------------------------------------------------------ the stream
     async def run(self) -> None:
@@ -101,8 +131,14 @@ class SetpointStreamer:
             self.counters.preemptions += 1
             self.set_state("hold")  # someone else has the vehicle: from now on only holds at the current pose
         if self.state == "track":
-            if self.encoded is not None:
-                self._send_tracking()
+            entry = self.current()
+            if entry is not None:
+                self._send_tracking(*entry)
+            elif self.plan is not None:  # planner output too old: the autopilot holds until a fresh one comes
+                self.counters.stale_holds += 1
+                self._send_hold()
+            else:  # before the first output of this handover
+                self._send_hold()
         elif self.state == "hold":
             self._send_hold()
 
@@ -129,8 +165,7 @@ class SetpointStreamer:
             return None
         return t.pos[2], float(quat_to_euler(t.att[2])[2])
 
-    def _send_tracking(self) -> None:
-        index, att, gim = self.encoded
+    def _send_tracking(self, key, att, gim) -> None:
         m = self.cfg.mavlink
         self.link.send(mav.MAVLink_set_attitude_target_message(
             self._t_ms(), m.target_system, m.target_component, att.type_mask, att.q,
@@ -141,19 +176,19 @@ class SetpointStreamer:
                 gim.pitch, gim.yaw, gim.pitch_rate, gim.yaw_rate))  # fmt: skip
         self.sent_thrust = att.thrust
         self.last_track_t = self.clock()
-        self._count_send(index)
+        self._count_send(key)
 
     def _t_ms(self) -> int:
         return int((self.clock() - self.t0) * 1e3) & 0xFFFFFFFF
 
-    def _count_send(self, index: int | None) -> None:
+    def _count_send(self, key) -> None:
         now = self.clock()
         c = self.counters
         c.setpoints_sent += 1
-        if index is not None:
-            if index == self._sent_cycle:
+        if key is not None:
+            if key == self._sent_cycle:
                 c.setpoints_resent += 1
-            self._sent_cycle = index
+            self._sent_cycle = key
         if self._last_send is not None:
             gap = now - self._last_send
             c.max_setpoint_gap_s = max(c.max_setpoint_gap_s, gap)

@@ -148,6 +148,19 @@ class Supervisor:
                 return self.sanitize(shifted, yaw_rad, gimbal_rad)
         return self.hover(t_s, yaw_rad, gimbal_rad, reason=self.counts.last_reason)
 
+    def ahead(self, t_s: float, offsets_s, yaw_rad: float, gimbal_rad: np.ndarray) -> tuple[Setpoint, ...]:
+        """The last good plan's setpoints at ``t_s`` + each offset (s), sanitized; stops at the first the plan
+        no longer covers. Not counted: they are sent only if the next cycle is late."""
+        out = []
+        for dt in offsets_s:
+            sp = self._shifted(t_s + dt)
+            if sp is None or not self._finite(sp):
+                break
+            counts, self.counts = self.counts, SupervisorCounts()
+            out.append(self.sanitize(sp, yaw_rad, gimbal_rad))
+            self.counts = counts
+        return tuple(out)
+
     def hover(self, t_s: float, yaw_rad: float, gimbal_rad: np.ndarray, reason: str = "") -> Setpoint:
         """Level attitude at ``yaw_rad``, hover thrust, zero rates, gimbal held at ``gimbal_rad`` (clipped)."""
         self.counts.fallback_hover += 1

@@ -1,0 +1,116 @@
+"""The perception stage: one camera frame -> an immutable :class:`PerceptionSnapshot`, off the control path.
+
+For each frame (camera rate, its own worker in the daemon; at the frame instant in lockstep): the object
+measurement z, V ((5a), (6)) with the camera attitude of the vehicle state at the frame; visual odometry
+(the object's image region excluded; started at the first frame from that pose); VO inlier landmarks ->
+the feature map, in the frame the planners fly in (with ``state_source: autopilot`` each frame's
+landmarks are placed relative to the autopilot's camera pose, so that VO drift does not move the map).
+
+The snapshot carries everything the control cycle needs from the frame, stamped with the frame time:
+the measurement with the camera pose it was taken from (the camera position of the selected state
+source), the VO estimate and a copy of the feature map. The stage's own objects (detector, VO, map)
+are touched only by :meth:`PerceptionStage.process`, so that it can run in another thread than the
+control cycle. Frames: world ENU, body FLU, paper camera (optical axis +x).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..config import Config
+from ..geometry import gimbal_rotation, quat_to_rot
+from ..localization.visual_odometry import VisualOdometry, VoEstimate
+from ..perception.feature_map import FeatureMap
+from ..perception.frames import Frame
+from ..perception.object_detector import ObjectPerception
+
+
+@dataclass(frozen=True)
+class ObjectObservation:
+    """One object measurement: z (m, camera frame), V (m^2), the camera rotation R_w_c and position (m, world)."""
+
+    z_c_m: np.ndarray
+    V_c_m2: np.ndarray
+    R_w_c: np.ndarray
+    p_cam_w_m: np.ndarray
+    range_m: float
+
+
+@dataclass(frozen=True)
+class PerceptionSnapshot:
+    """What one frame gave, stamped with the frame time ``t_s`` (s, the caller's clock)."""
+
+    t_s: float
+    observation: ObjectObservation | None
+    vo: VoEstimate | None
+    features_w_m: np.ndarray  # (n, 3) the feature map after this frame (a copy)
+    info: dict = field(default_factory=dict)  # t_s, detected, range_m, error (JSON-able)
+    errors: int = 0  # perception errors in this frame
+    process_s: float = 0.0  # wall time of the perception work (s)
+
+
+class PerceptionStage:
+    def __init__(self, config: Config) -> None:
+        self.cfg = config
+        self.axes = config.gimbal.axes
+        self.detector = ObjectPerception.from_config(config)
+        self.feature_map = FeatureMap.from_config(config.perception)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the map, the VO and the detector's state (call from the thread that runs :meth:`process`)."""
+        self.feature_map.clear()
+        self.detector.detector.reset()
+        self.vo = VisualOdometry.from_config(self.cfg)
+        self._vo_started = False
+
+    def process(self, frame: Frame, pos_w_m: np.ndarray, q_wb: np.ndarray,
+                gimbal_rad: np.ndarray) -> PerceptionSnapshot:  # fmt: skip
+        """Perceive ``frame`` taken with the vehicle at ``pos_w_m`` (m, world), attitude ``q_wb`` and gimbal
+        joint angles ``gimbal_rad`` (the vehicle state at the frame; finite, checked by the caller)."""
+        c0 = time.perf_counter()
+        R_w_c = quat_to_rot(q_wb) @ gimbal_rotation(gimbal_rad, self.axes)
+        info: dict = {"t_s": _f(frame.t_s), "detected": False}
+        errors = 0
+        meas = None
+        try:
+            meas = self.detector.measure(frame, R_w_c)
+        except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
+            errors += 1
+            info["error"] = f"object perception: {exc}"
+        vo_est = None
+        if frame.depth_mm is not None:
+            try:
+                if not self._vo_started:
+                    self.vo.reset(frame.t_s, pos_w_m, R_w_c)
+                    self._vo_started = True
+                vo_est = self.vo.step(frame, R_w_c, exclude_boxes=() if meas is None else (meas.bbox_px,))
+                if not vo_est.lost and len(vo_est.points_w_m):
+                    pts = vo_est.points_w_m
+                    if self.cfg.runtime.state_source != "vision":  # the map lives in the frame the planners fly in
+                        pts = pos_w_m + ((pts - vo_est.p_w_m) @ vo_est.R_w_c) @ R_w_c.T
+                    self.feature_map.insert(pts, frame.t_s)
+            except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
+                errors += 1
+                info["error"] = f"visual odometry: {exc}"
+        obs = None
+        if meas is not None:
+            info["detected"] = True
+            info["range_m"] = _f(meas.range_m)
+            use_vo = (self.cfg.runtime.state_source == "vision" and vo_est is not None and not vo_est.lost
+                      and vo_est.t_s == frame.t_s)  # fmt: skip
+            p_cam = vo_est.p_w_m if use_vo else np.asarray(pos_w_m, float)
+            obs = ObjectObservation(meas.z_c_m, meas.V_c_m2, R_w_c, p_cam, float(meas.range_m))
+        feats = self.feature_map.points_w_m()
+        return PerceptionSnapshot(float(frame.t_s), obs, vo_est, np.array(feats, copy=True), info, errors,
+                                  time.perf_counter() - c0)  # fmt: skip
+
+
+def _f(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
