@@ -243,6 +243,10 @@ def test_run_and_fly_commands_reject_bad_input(capsys):
     assert "64 hex digits" in capsys.readouterr().err
     assert main(["fly", "--duration", "0"]) == 2
     capsys.readouterr()
+    t0 = time.monotonic()
+    assert main(["fly", "--scenario", "nonexistent", "--duration", "1"]) == 2  # checked before anything starts
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "unknown scenario 'nonexistent'" in err and time.monotonic() - t0 < 5.0
 
 
 def test_fly_command_unwritable_log_dir_is_an_error_line(tmp_path, capsys):

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
 import socket
 import threading
 import time
@@ -14,6 +13,7 @@ import time
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
+from test_daemon import _notify_socket
 
 from sitl.runner import RunnerOptions, start_in_thread
 from slot_companion.config import load_config
@@ -133,14 +133,6 @@ async def test_the_gimbal_is_watched_given_up_to_another_controller_and_released
     d2, result2, runner2, _ = await _session(tmp_path, lambda c: AltitudeHold(c, 1.5), 2.0)
     assert result2.status == "completed" and "gimbal_released" in result2.timings
     assert d2.final_gimbal_primary == (0, 0)  # released on exit
-
-
-def _notify_socket(tmp_path):
-    path = str(tmp_path / "notify.sock")
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(path)
-    sock.setblocking(False)
-    return sock, {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "200000", "WATCHDOG_PID": str(os.getpid())}
 
 
 @pytest.mark.slow

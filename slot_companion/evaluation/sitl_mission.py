@@ -187,6 +187,9 @@ def fly(
 ) -> tuple[MissionResult, dict]:
     """Fly the SITL mission; returns (result, summary). ``summary["ok"]``: mission completed, OFFBOARD held
     for the duration and the vehicle ended landed and disarmed (by ground truth)."""
+    from sitl.scenario import load_scenario  # the mission runner may import sitl
+
+    load_scenario(scenario)  # a bad scenario is a one-line ScenarioError (ValueError) before anything starts
     out_dir = Path(log_dir or config.runtime.log_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     # each mission flies a fresh SITL boot: its restart-guard markers live with its logs
