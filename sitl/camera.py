@@ -1,11 +1,13 @@
-"""RGB-D camera renderer: ground by homography of its texture, the ground robot drawn in.
+"""RGB-D camera renderer: ground by homography of its texture, boxes / walls face by face, the ground robot drawn in.
 
 Entry point::
 
-    cam = Camera(CameraSpec(), world, objects=[robot], rng=np.random.default_rng(0))
+    cam = Camera(CameraSpec(), world, objects=[robot], rng=np.random.default_rng(0), errors=None)
     rgb, depth_mm = cam.render(p_w_m, R_w_c, t_s)   # uint8 (H, W, 3) R,G,B order; uint16 (H, W) mm
     rgb, z_m = cam.render_clean(p_w_m, R_w_c, t_s)  # noise-free; float32 true depth in m, inf = nothing
     uv_px, z_m = cam.project(points_w_m, p_w_m, R_w_c)
+    t_deliver = cam.capture(p_w_m, R_w_c, t_s)      # render now, queue for delivery after the latency
+    for f in cam.delivered(t_now_s): f.t_capture_s, f.t_delivery_s, f.rgb, f.depth_mm
 
 Pose: ``p_w_m`` is the camera's optical centre in world ENU (m), ``R_w_c`` maps paper-camera-frame
 vectors into the world (camera frame C: optical axis +x, y left, z up; at zero gimbal angles it
@@ -15,22 +17,30 @@ The renderer reads the true pose; what it returns is what a real RGB-D camera gi
 Image: pinhole, no distortion, pixel centres at integer coordinates (cx = 319.5 is the centre of a
 640 px row). Ground = ``world.texture`` warped by ``cv2.warpPerspective`` of the plane's homography
 (one call per band of rows, each from the texture pyramid level with 1-2 texels per pixel so that
-far ground is not aliased); beyond the world's extent the ground is white (grey ``world.WHITE``);
-above the horizon a uniform sky colour with invalid depth. Objects: boxes with Lambert-shaded
-coloured sides and a white top face carrying the ArUco tag (the white margin is its quiet zone),
-drawn face by face with back-face culling, near-plane clipping and an exact per-pixel ray-face
-test with a depth test, so objects occlude the ground and each other correctly.
+far ground is not aliased; a ground without texture is filled, not warped); beyond the world's
+extent the ground is white (grey ``world.WHITE``). Boxes and walls (``world.faces``): each
+front-facing quad, clipped to the near plane, is warped from its texture by its exact plane
+homography into its bounding box, with its depth in closed form per pixel (1/z is affine in the
+pixel for a plane) and composited by a per-pixel depth test (z-buffer), so the depth image holds the
+nearest surface's exact depth and the RGB its texture. Where nothing is hit, a uniform sky colour
+with invalid depth. Objects: boxes with Lambert-shaded coloured sides and a white top face carrying
+the ArUco tag (the white margin is its quiet zone), drawn face by face with back-face culling,
+near-plane clipping and an exact per-pixel ray-face test with the same depth test, so walls and
+boxes hide the object behind them and the object hides what is behind it.
 
-Depth: distance along the optical axis (OpenCV z), computed in closed form per pixel (plane and box
-faces), in millimetres; 0 = invalid (sky, or outside ``[depth_min_m, depth_max_m]`` after noise).
+Depth: distance along the optical axis (OpenCV z), in millimetres; 0 = invalid (sky, or outside
+``[depth_min_m, depth_max_m]`` after the error).
 
-Noise (both drawn from the ``rng`` passed in; pass a seeded Generator for repeatable frames):
+Errors (``errors``, a :class:`sitl.camera_errors.CameraErrors`; default ``CameraErrors.legacy(spec)``,
+the model before the lab scenarios), all drawn from the ``rng`` passed in:
 
-- RGB: additive Gaussian, std ``rgb_noise_std`` digital numbers per channel, saturated to 0..255.
-- Depth, L515-like (time of flight, noise growing about linearly with range): Gaussian with
-  ``std(z) = depth_noise_std0_m + depth_noise_std_per_m * z``; defaults 1.5 mm + 1.2 mm/m, i.e.
-  2.7 mm at 1 m, 3.9 mm at 2 m, 6.3 mm at 4 m, 12.3 mm at 9 m (an L515 states about 2.5 mm
-  precision at 1 m and 5-14 mm accuracy up to 9 m). Then rounded to whole millimetres.
+- depth: ``z (1 + bias_per_m) + (std0 + std_per_m z + std_per_m2 z^2) n`` per pixel, then whole mm;
+  legacy: ``std(z) = depth_noise_std0_m + depth_noise_std_per_m * z`` (1.5 mm + 1.2 mm/m), no bias;
+- blur (optics, before the sensor noise): Gaussian defocus, and motion blur from the camera's
+  angular rate over the exposure (``render(..., omega_c_rad_s=w)``, rad/s in frame C; without it
+  the rate is estimated from the previous render's pose if that is at most 0.2 s old);
+- pixel noise: additive Gaussian ``pixel_noise_std_dn`` per channel, saturated to 0..255;
+- latency: ``capture`` / ``delivered`` (``render`` returns the frame at once).
 
 For speed (target >= 200 frames/s at 640x480), per-frame noise is taken from banks of Gaussian
 samples drawn once from ``rng`` at construction, at a random offset drawn from ``rng`` per frame;
@@ -46,14 +56,16 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .camera_errors import CameraErrors, DeliveredFrame, FrameDelay, apply_blur, so3_log
 from .objects import GroundRobot
-from .world import WHITE, World
+from .world import LIGHT_W, WHITE, World
 
 #: columns: OpenCV camera axes (x right, y down, z forward) expressed in the paper camera frame C
 R_C_CV = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 SKY_RGB = (190, 210, 235)
 _NEAR_M = 0.02
-_LIGHT_W = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
+_LIGHT_W = LIGHT_W
+_OMEGA_MAX_GAP_S = 0.2  # s: estimate the angular rate from the previous render only if it is this recent
 _TOP_PX_PER_M = 1200.0  # top-face texture resolution (0.2 m tag -> 240 px, 40 px per cell)
 
 
@@ -143,20 +155,30 @@ class Camera:
         world: World,
         objects: Sequence[GroundRobot] = (),
         rng: np.random.Generator | None = None,
+        errors: CameraErrors | None = None,
     ) -> None:
         self.spec = spec
         self.world = world
         self._boxes = [_BoxModel(o) for o in objects]
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.errors = errors if errors is not None else CameraErrors.legacy(spec)
         W, H = spec.width_px, spec.height_px
         self._a = ((np.arange(W) - spec.cx_px) / spec.fx_px).astype(np.float32)  # x/z of each column
         self._b = ((np.arange(H) - spec.cy_px) / spec.fy_px).astype(np.float32)  # y/z of each row
         self._K = spec.K
         n = H * W
-        rgb_noise = np.round(self.rng.normal(0.0, spec.rgb_noise_std, 6 * n))
-        self._rgb_pos = np.clip(rgb_noise, 0, 255).astype(np.uint8)
-        self._rgb_neg = np.clip(-rgb_noise, 0, 255).astype(np.uint8)
-        self._depth_bank = self.rng.standard_normal(2 * n, dtype=np.float32)
+        # noise banks, drawn in this order (pixel noise, depth, then the latency stream) only for sources that are on
+        std_dn = self.errors.pixel_noise_std_dn
+        if std_dn > 0:
+            rgb_noise = np.round(self.rng.normal(0.0, std_dn, 6 * n))
+            self._rgb_pos = np.clip(rgb_noise, 0, 255).astype(np.uint8)
+            self._rgb_neg = np.clip(-rgb_noise, 0, 255).astype(np.uint8)
+        if self.errors.depth is not None:
+            self._depth_bank = self.rng.standard_normal(2 * n, dtype=np.float32)
+        lat_rng = np.random.default_rng(int(self.rng.integers(2**63))) if self.errors.latency is not None else None
+        self.delay = FrameDelay(self.errors.latency, lat_rng)
+        self._sky_img: np.ndarray | None = None
+        self._last_pose: tuple[float, np.ndarray] | None = None
 
     @property
     def objects(self) -> list[GroundRobot]:
@@ -178,10 +200,42 @@ class Camera:
 
     # -- rendering -----------------------------------------------------------------------------
 
-    def render(self, p_w_m, R_w_c, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """Noisy frame at time t_s: (rgb uint8 (H, W, 3) in R, G, B order, depth uint16 (H, W) in mm, 0 = invalid)."""
+    def render(self, p_w_m, R_w_c, t_s: float, omega_c_rad_s=None) -> tuple[np.ndarray, np.ndarray]:
+        """Frame at time t_s with the camera's errors: (rgb uint8 (H, W, 3) in R, G, B order, depth uint16
+        (H, W) in mm, 0 = invalid). ``omega_c_rad_s``: the camera's angular velocity (rad/s, frame C) for
+        motion blur; None = estimated from the previous render's pose (see the module doc)."""
         rgb, z = self.render_clean(p_w_m, R_w_c, t_s)
+        R = np.asarray(R_w_c, dtype=float).reshape(3, 3)
+        blur = self.errors.blur
+        if blur is not None:
+            if omega_c_rad_s is None:
+                omega_c_rad_s = self._estimated_rate(R, t_s)
+            rgb = self._apply_blur(rgb, blur, omega_c_rad_s)
+        self._last_pose = (float(t_s), R.copy())
         return self._add_rgb_noise(rgb), self._depth_to_mm(z)
+
+    def capture(self, p_w_m, R_w_c, t_s: float, omega_c_rad_s=None) -> float:
+        """Render the frame captured at t_s (its timestamp) and queue it; returns its delivery time (s)."""
+        rgb, depth = self.render(p_w_m, R_w_c, t_s, omega_c_rad_s)
+        return self.delay.push(t_s, rgb, depth)
+
+    def delivered(self, t_now_s: float) -> list[DeliveredFrame]:
+        """Captured frames whose delivery time has come by t_now_s (s), oldest first (each returned once)."""
+        return self.delay.pop_due(t_now_s)
+
+    def _estimated_rate(self, R_w_c: np.ndarray, t_s: float) -> np.ndarray:
+        """Angular velocity (rad/s, frame C) from the previous render's attitude; zero without a recent one."""
+        if self._last_pose is None:
+            return np.zeros(3)
+        t0, R0 = self._last_pose
+        dt = float(t_s) - t0
+        if not 0.0 < dt <= _OMEGA_MAX_GAP_S:
+            return np.zeros(3)
+        return so3_log(R0.T @ R_w_c) / dt
+
+    def _apply_blur(self, rgb: np.ndarray, blur, omega_c_rad_s) -> np.ndarray:
+        w_cv = R_C_CV.T @ np.asarray(omega_c_rad_s, dtype=float).reshape(3)
+        return apply_blur(rgb, self._K, w_cv, blur)
 
     def render_clean(self, p_w_m, R_w_c, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Noise-free frame: rgb uint8 (H, W, 3) and true depth float32 (H, W) in m (inf = nothing, <= 0 never)."""
@@ -197,13 +251,85 @@ class Camera:
         if p[2] <= 1e-3:  # camera at or below the ground: nothing to see
             return np.zeros((H, W, 3), np.uint8), np.full((H, W), np.inf, np.float32)
         z = self._ground_depth(R_w_cv, p[2])
-        rgb = cv2.cvtColor(self._ground_image(R_cv_w, p, z), cv2.COLOR_GRAY2RGB)
+        if self.world.ground_uniform:
+            grey = np.full((H, W), WHITE, np.uint8)
+        else:
+            grey = self._ground_image(R_cv_w, p, z)
         sky = self._sky_polygon(R_w_cv)
-        if sky is not None:
-            cv2.fillConvexPoly(rgb, sky, SKY_RGB, lineType=cv2.LINE_8, shift=4)
+        if self.world.faces:
+            self._draw_faces(R_cv_w, p, grey, z)
+            rgb = cv2.cvtColor(grey, cv2.COLOR_GRAY2RGB)
+            if sky is not None:  # what no face covers above the horizon: nothing hit, infinite depth
+                if self._sky_img is None:
+                    self._sky_img = np.empty((H, W, 3), np.uint8)
+                    self._sky_img[:] = SKY_RGB
+                cv2.copyTo(self._sky_img, cv2.compare(z, 3.0e38, cv2.CMP_GT), rgb)
+        else:
+            rgb = cv2.cvtColor(grey, cv2.COLOR_GRAY2RGB)
+            if sky is not None:
+                cv2.fillConvexPoly(rgb, sky, SKY_RGB, lineType=cv2.LINE_8, shift=4)
         for box in self._boxes:
             self._draw_box(box, R_cv_w, p, t_s, rgb, z)
         return rgb, z
+
+    def _draw_faces(self, R_cv_w: np.ndarray, p: np.ndarray, grey: np.ndarray, z: np.ndarray) -> None:
+        """Composite the world's box / wall faces into grey / z in place (z-buffer, nearest surface wins)."""
+        K = self._K
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        W, H = self.spec.width_px, self.spec.height_px
+        for face in self.world.faces:
+            cw = face.corners_w_m
+            if face.normal_w @ (p - cw[0]) <= 1e-9:
+                continue  # back face (or seen edge-on)
+            fcv = (cw - p) @ R_cv_w.T
+            if np.all(fcv[:, 2] < _NEAR_M):
+                continue
+            if np.all(fcv[:, 2] >= _NEAR_M):
+                P = fcv
+            else:
+                P = np.asarray(_clip_polygon([tuple(x) for x in fcv], lambda *X: X[2] - _NEAR_M))
+                if len(P) < 3:
+                    continue
+            u = fx * P[:, 0] / P[:, 2] + cx
+            v = fy * P[:, 1] / P[:, 2] + cy
+            u0, v0 = max(int(math.floor(u.min())), 0), max(int(math.floor(v.min())), 0)
+            u1, v1 = min(int(math.ceil(u.max())) + 1, W), min(int(math.ceil(v.max())) + 1, H)
+            if u0 >= u1 or v0 >= v1:
+                continue
+            w, h = u1 - u0, v1 - v0
+            # the plane n . X = d (OpenCV frame): along the ray z (a, b, 1), 1 / z = (n0 a + n1 b + n2) / d
+            n_cv = R_cv_w @ face.normal_w
+            d = float(n_cv @ fcv[0])
+            k0, k1, k2 = np.float32(n_cv[0] / d), np.float32(n_cv[1] / d), np.float32(n_cv[2] / d)
+            zf = cv2.divide(1.0, k0 * self._a[None, u0:u1] + (k1 * self._b[v0:v1] + k2)[:, None])
+            mask = _convex_mask(u - u0, v - v0, w, h)
+            z_roi = z[v0:v1, u0:u1]
+            cv2.bitwise_and(mask, cv2.compare(zf, z_roi, cv2.CMP_LT), dst=mask)
+            g_roi = grey[v0:v1, u0:u1]
+            if face.value is not None:
+                cv2.copyTo(np.full((h, w), face.value, np.uint8), mask, g_roi)
+            else:
+                cv2.copyTo(self._face_texture(face, fcv, P, (u0, v0, w, h)), mask, g_roi)
+            cv2.copyTo(zf, mask, z_roi)
+
+    def _face_texture(self, face, fcv: np.ndarray, P: np.ndarray, roi) -> np.ndarray:
+        """A face's texture warped into the ROI (u0, v0, w, h) by its plane's exact homography, from the pyramid
+        level with 1-2 texels per pixel at the visible part's typical depth."""
+        u0, v0, w, h = roi
+        zs = P[:, 2]
+        z_typ = math.sqrt(max(float(zs.min()), _NEAR_M) * float(zs.max()))
+        texels_per_px = z_typ / (self.spec.fx_px * face.m_per_px)
+        levels = face.pyramid
+        k = int(np.clip(math.floor(math.log2(max(texels_per_px, 1.0))), 0, len(levels) - 1))
+        tex = levels[k]
+        lh, lw = tex.shape
+        o, e_u, e_v = fcv[0], fcv[1] - fcv[0], fcv[3] - fcv[0]
+        M = np.column_stack([e_u / lw, e_v / lh, o + 0.5 * e_u / lw + 0.5 * e_v / lh])  # texel centre -> camera
+        H_tex_to_roi = np.array([[1.0, 0.0, -u0], [0.0, 1.0, -v0], [0.0, 0.0, 1.0]]) @ self._K @ M
+        return cv2.warpPerspective(
+            tex, np.linalg.inv(H_tex_to_roi), (w, h),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE,
+        )  # fmt: skip
 
     def _ground_image(self, R_cv_w: np.ndarray, p: np.ndarray, z: np.ndarray) -> np.ndarray:
         """Grey ground image: the texture warped by the plane's homography, from the texture pyramid
@@ -342,7 +468,7 @@ class Camera:
     # -- noise ---------------------------------------------------------------------------------
 
     def _add_rgb_noise(self, rgb: np.ndarray) -> np.ndarray:
-        if self.spec.rgb_noise_std == 0:
+        if self.errors.pixel_noise_std_dn == 0:
             return rgb
         n = rgb.size
         off = int(self.rng.integers(0, self._rgb_pos.size - n))
@@ -351,17 +477,43 @@ class Camera:
         return cv2.subtract(out, self._rgb_neg[off : off + n].reshape(rgb.shape), dst=out)
 
     def _depth_to_mm(self, z_m: np.ndarray) -> np.ndarray:
-        s = self.spec
-        n = z_m.size
-        off = int(self.rng.integers(0, self._depth_bank.size - n))
-        noise = self._depth_bank[off : off + n].reshape(z_m.shape)
-        # zn = z + (std0 + k z) n; inf (nothing) stays inf or becomes NaN, both fail the range test
-        zn = cv2.scaleAdd(cv2.multiply(z_m, noise), s.depth_noise_std_per_m, z_m)
-        zn = cv2.scaleAdd(noise, s.depth_noise_std0_m, zn)
+        s, de = self.spec, self.errors.depth
+        if de is None:
+            zn = z_m
+        else:
+            n = z_m.size
+            off = int(self.rng.integers(0, self._depth_bank.size - n))
+            noise = self._depth_bank[off : off + n].reshape(z_m.shape)
+            # inf (nothing) stays inf or becomes NaN, both fail the range test
+            if de.std_per_m2 == 0 and de.bias_per_m == 0:  # zn = z + (std0 + k z) n
+                zn = cv2.scaleAdd(cv2.multiply(z_m, noise), de.std_per_m, z_m)
+                zn = cv2.scaleAdd(noise, de.std0_m, zn)
+            else:  # zn = (1 + bias) z + (std0 + k1 z + k2 z^2) n
+                std = cv2.addWeighted(cv2.multiply(z_m, z_m), de.std_per_m2, z_m, de.std_per_m, de.std0_m)
+                zn = cv2.addWeighted(z_m, 1.0 + de.bias_per_m, cv2.multiply(std, noise), 1.0, 0.0)
         valid = cv2.inRange(zn, s.depth_min_m, s.depth_max_m)
         out = np.zeros(z_m.shape, np.uint16)
         cv2.copyTo(cv2.multiply(zn, 1000.0, dtype=cv2.CV_16U), valid, out)  # rounds to whole mm
         return out
+
+
+def _convex_mask(x: np.ndarray, y: np.ndarray, w: int, h: int) -> np.ndarray:
+    """uint8 (h, w) mask, 1 where the pixel centre (integer coordinates) lies inside the convex polygon with
+    vertices (x, y) (px, in order; boundary included): the exact coverage rule, per row the span between
+    the polygon's edges at the row's centre line."""
+    x0, y0 = np.asarray(x, float), np.asarray(y, float)
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    dy = y1 - y0
+    keep = dy != 0
+    x0, y0, x1, dy = x0[keep], y0[keep], x1[keep], dy[keep]
+    rows = np.arange(h, dtype=float)
+    t = (rows[None, :] - y0[:, None]) / dy[:, None]  # (edges, rows)
+    xs = x0[:, None] + t * (x1 - x0)[:, None]
+    ok = (t >= 0.0) & (t <= 1.0)
+    lo = np.ceil(np.where(ok, xs, np.inf).min(axis=0) - 1e-9)
+    hi = np.floor(np.where(ok, xs, -np.inf).max(axis=0) + 1e-9)
+    cols = np.arange(w, dtype=float)
+    return ((cols[None, :] >= lo[:, None]) & (cols[None, :] <= hi[:, None])).view(np.uint8)
 
 
 def _clip_polygon(poly, f) -> list[tuple[float, ...]]:

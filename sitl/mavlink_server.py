@@ -36,6 +36,10 @@ only here. What it does:
 Malformed bytes, messages for other systems, bad values and unsupported requests are ignored and
 counted in ``stats``; nothing a peer sends can raise out of ``service()``.
 
+Attitude in ATTITUDE, ATTITUDE_QUATERNION, ODOMETRY and the GLOBAL_POSITION_INT heading is the
+autopilot's estimate ``SimVehicle.q_wb_est`` (the true attitude unless the vehicle has an attitude
+error); rates, IMU and gimbal angles are the sensors' (true) values.
+
 The local frame of LOCAL_POSITION_NED / ODOMETRY is the simulator world (origin at the world origin,
 z = 0 on the ground plane), rotated to NED; GLOBAL_POSITION_INT places that origin at ``origin``.
 """
@@ -480,7 +484,8 @@ class MavlinkServer:
         return mav.MAVLink_extended_sys_state_message(mav.MAV_VTOL_STATE_UNDEFINED, int(self.v.autopilot.landed_state))
 
     def _q_ned_frd(self) -> np.ndarray:
-        return quat_enu_flu_to_ned_frd(self.v.x[3:7])
+        """The autopilot's attitude ESTIMATE in NED/FRD (the true attitude when the vehicle has no attitude error)."""
+        return quat_enu_flu_to_ned_frd(self.v.q_wb_est)
 
     def _attitude(self):
         roll, pitch, yaw = matrix_to_euler_zyx(quat_to_rot(self._q_ned_frd()))
@@ -527,7 +532,7 @@ class MavlinkServer:
         s = self.v.read_imu()
         acc, gyr = flu_to_frd(s.accel_m_s2), flu_to_frd(s.gyro_rad_s)
         mag_ned = np.array([0.21, 0.015, 0.43])  # gauss, roughly the field at the default origin
-        mag = quat_to_rot(self._q_ned_frd()).T @ mag_ned
+        mag = quat_to_rot(quat_enu_flu_to_ned_frd(self.v.x[3:7])).T @ mag_ned  # the sensor sees the true attitude
         alt = self.origin[2] + float(self.v.x[2])
         p_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
         return mav.MAVLink_highres_imu_message(self._t_us, *acc, *gyr, *mag, p_hpa, 0.0, alt, 25.0, 0x1FFF, 0)

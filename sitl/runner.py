@@ -1,8 +1,11 @@
 """Real-time SITL loop: vehicle physics + autopilot, MAVLink server, camera server, ground-truth log.
 
 ``SitlRunner(options).run(stop_event)`` advances the simulated clock at ``speed`` times the wall
-clock, in control steps of the vehicle (4 ms), services MAVLink after every step, renders and
-publishes camera frames at the scenario's camera rate, and writes ground truth. It returns when the
+clock, in control steps of the vehicle (4 ms), services MAVLink after every step, renders camera
+frames at the scenario's camera rate (from the true camera pose at the capture time, stamped with
+it) and publishes each once its latency has passed (``camera_errors.latency``; at once without),
+and writes ground truth. With ``camera_errors.attitude`` the vehicle's autopilot flies on, and
+MAVLink reports, an attitude estimate with a slowly varying error (``SimVehicle.q_wb_est``). It returns when the
 duration is reached or ``stop_event`` is set; ``close()`` releases every socket and file.
 
 Ground-truth log: JSON Lines, one object per sample (``log_rate_hz``), world ENU / body FLU:
@@ -76,7 +79,9 @@ class SitlRunner:
         if self.scenario is not None:
             start, yaw = self.scenario.vehicle_position_w_m, self.scenario.vehicle_yaw_rad
         in_air = start[2] > self.airframe.ground_clearance_m + 0.05
-        self.vehicle = SimVehicle(self.airframe, rng=rng, start_pos_w_m=start, start_yaw_rad=yaw, in_air=in_air)
+        att_err = self.scenario.attitude_error(np.random.default_rng([self.seed, 3])) if self.scenario else None
+        self.vehicle = SimVehicle(self.airframe, rng=rng, start_pos_w_m=start, start_yaw_rad=yaw, in_air=in_air,
+                                  attitude_error=att_err)  # fmt: skip
         self.duration_s = options.duration_s
         if self.duration_s is None and self.scenario is not None:
             self.duration_s = self.scenario.duration_s
@@ -134,6 +139,7 @@ class SitlRunner:
             "mode": v.mode,
             "armed": v.armed,
             "landed_state": int(v.autopilot.landed_state),
+            "attitude_error_w_rad": v.attitude_error_w_rad.tolist(),
         }
 
     # ------------------------------------------------------------------ loop
@@ -164,15 +170,17 @@ class SitlRunner:
                 if log_dt is not None and v.t_s + 1e-9 >= next_log:
                     self._log.write(json.dumps(self.ground_truth()) + "\n")
                     next_log += log_dt
+                if frame_dt is not None:  # capture at the camera rate, serve each frame once its latency passed
+                    if v.t_s + 1e-9 >= next_frame:
+                        self.camera.capture(v.cam_pos_w_m, v.R_w_c, v.t_s, v.omega_c_rad_s)
+                        next_frame += frame_dt
+                        if next_frame < v.t_s:
+                            next_frame = v.t_s + frame_dt
+                    for f in self.camera.delivered(v.t_s):
+                        self.camera_server.publish(f.t_capture_s, f.rgb, f.depth_mm)
+                        self.frames += 1
                 if self.duration_s is not None and v.t_s >= self.duration_s - 1e-9:
                     break
-            if frame_dt is not None and v.t_s + 1e-9 >= next_frame:
-                rgb, depth = self.camera.render(v.cam_pos_w_m, v.R_w_c, v.t_s)
-                self.camera_server.publish(v.t_s, rgb, depth)
-                self.frames += 1
-                next_frame += frame_dt
-                if next_frame < v.t_s:
-                    next_frame = v.t_s + frame_dt
             wake = (v.t_s + step_s - sim0) / speed + wall0
             timeout = max(0.0, wake - time.monotonic())
             if timeout > 0:

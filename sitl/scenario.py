@@ -7,6 +7,8 @@ Entry points::
     cam = sc.make_camera(rng)                # sitl.camera.Camera of this world and object
     sc.robot.position_w_m(t_s)               # the object (sitl.objects.GroundRobot)
     sc.vehicle_position_w_m, sc.vehicle_yaw_rad, sc.duration_s, sc.seed
+    sc.camera_errors                         # sitl.camera_errors.CameraErrors (make_camera uses it)
+    sc.attitude_error(rng)                   # AttitudeErrorProcess for SimVehicle(attitude_error=...), or None
 
 Bad input raises :class:`ScenarioError` (a ValueError) with one line naming the file and the key
 path, e.g. ``scenario line.yaml: object.motion.speed_m_s must be a finite number, got 'fast'``.
@@ -24,6 +26,10 @@ Schema (every key except ``object.motion`` is optional; defaults in brackets; wo
       seed: 0                         # texture seed [0]
       areas:                          # painted over the base, in order
         - {kind: textured, rect_m: [x_min, x_max, y_min, y_max]}
+      walls:                          # axis-aligned boxes standing on the ground (a wall: a thin one)
+        - {position_m: [x, y], size_m: [sx, sy, sz], texture: textured | white, seed: 0}
+      boxes:                          # the same keys as walls [texture textured, seed 0]
+        - {position_m: [x, y], size_m: [sx, sy, sz], texture: textured, seed: 4}
     object:
       size_m: [0.25, 0.25, 0.2]       # m, length (along heading), width, height of the box
       colour_rgb: [220, 30, 20]       # side colour (saturated red: OpenCV hue ~1)
@@ -35,7 +41,14 @@ Schema (every key except ``object.motion`` is optional; defaults in brackets; wo
     camera:                           # sitl.camera.CameraSpec fields [defaults = config/default.yaml camera]
       width_px: 640, height_px: 480, fx_px: 457.0, fy_px: 457.0, cx_px: 319.5, cy_px: 239.5,
       depth_min_m: 0.25, depth_max_m: 9.0, rate_hz: 30.0,
-      rgb_noise_std: 2.0, depth_noise_std0_m: 0.0015, depth_noise_std_per_m: 0.0012
+      rgb_noise_std: 2.0, depth_noise_std0_m: 0.0015, depth_noise_std_per_m: 0.0012   # legacy noise model
+    camera_errors:                    # omitted: the legacy model (the camera.* noise above only)
+                                      # l515 | off | a mapping of sections over the l515 values
+      depth: {std0_m: 0.0023, std_per_m: 0.0, std_per_m2: 0.00016, bias_per_m: 0.0015}   # or off
+      pixel_noise: {std_dn: 2.0}      # DN per channel, or off
+      blur: {defocus_sigma_px: 0.5, exposure_s: 0.008}  # px, s; or off
+      latency: {mean_s: 0.030, jitter_s: 0.005}         # s, uniform +- jitter; or off
+      attitude: {tilt_std_rad: 0.00873, yaw_std_rad: 0.01745, tau_s: 20.0}  # rad, s; or off
 """
 
 from __future__ import annotations
@@ -50,8 +63,9 @@ import numpy as np
 import yaml
 
 from .camera import Camera, CameraSpec
+from .camera_errors import AttitudeError, AttitudeErrorProcess, BlurError, CameraErrors, DepthError, LatencyError
 from .objects import ArucoTag, GroundRobot, motion_from_dict
-from .world import Area, World, WorldLayout, build_world
+from .world import Area, Box, World, WorldLayout, build_world
 
 SCENARIO_DIR = Path(__file__).with_name("scenarios")
 
@@ -83,15 +97,27 @@ class Scenario:
     vehicle_yaw_rad: float
     camera: CameraSpec
     source: str
+    camera_errors: CameraErrors | None = None  # None: the legacy model, CameraErrors.legacy(camera)
 
     def world(self) -> World:
-        """The ground (texture generated on first use, cached per layout)."""
+        """The ground and its boxes / walls (textures generated on first use, cached per layout)."""
         return build_world(self.layout)
 
+    @property
+    def errors(self) -> CameraErrors:
+        """The camera error model in effect (the legacy one when the scenario has no ``camera_errors``)."""
+        return self.camera_errors if self.camera_errors is not None else CameraErrors.legacy(self.camera)
+
     def make_camera(self, rng: np.random.Generator | None = None) -> Camera:
-        """A renderer of this scenario's world and object; noise from ``rng`` [default_rng(seed)]."""
+        """A renderer of this scenario's world and object with its camera errors; noise from ``rng``
+        [default_rng(seed)]."""
         rng = rng if rng is not None else np.random.default_rng(self.seed)
-        return Camera(self.camera, self.world(), [self.robot], rng)
+        return Camera(self.camera, self.world(), [self.robot], rng, errors=self.errors)
+
+    def attitude_error(self, rng: np.random.Generator) -> AttitudeErrorProcess | None:
+        """The autopilot attitude-estimate error process for ``SimVehicle(attitude_error=...)``, or None if off."""
+        spec = self.errors.attitude
+        return AttitudeErrorProcess(spec, rng) if spec is not None else None
 
 
 def scenario_names() -> list[str]:
@@ -169,8 +195,27 @@ def _int(d: dict, key: str, path: str, default=None) -> int:
     return v
 
 
+def _boxes(w: dict, key: str) -> list[Box]:
+    items = w.get(key, []) or []
+    if not isinstance(items, list):
+        raise _Bad(f"world.{key}", "must be a list of {position_m, size_m, texture, seed}")
+    out = []
+    for i, b in enumerate(items):
+        path = f"world.{key}[{i}]"
+        b = _map(b, path, {"position_m", "size_m", "texture", "seed"})
+        texture = b.get("texture", "textured")
+        if texture not in ("white", "textured"):
+            raise _Bad(f"{path}.texture", f"must be white or textured, got {texture!r}")
+        try:
+            out.append(Box(_vec(b, "position_m", path + ".", 2), _vec(b, "size_m", path + ".", 3), texture,
+                           _int(b, "seed", path + ".", 0)))  # fmt: skip
+        except ValueError as exc:
+            raise _Bad(path + ".", str(exc)) from None
+    return out
+
+
 def _layout(d: dict) -> WorldLayout:
-    w = _map(d.get("world"), "world", {"extent_m", "m_per_px", "base", "seed", "areas"})
+    w = _map(d.get("world"), "world", {"extent_m", "m_per_px", "base", "seed", "areas", "walls", "boxes"})
     base = w.get("base", "white")
     if base not in ("white", "textured"):
         raise _Bad("world.base", f"must be white or textured, got {base!r}")
@@ -192,6 +237,7 @@ def _layout(d: dict) -> WorldLayout:
             base=base,
             areas=tuple(areas),
             seed=_int(w, "seed", "world.", 0),
+            boxes=tuple(_boxes(w, "walls") + _boxes(w, "boxes")),
         )
     except ValueError as exc:
         raise _Bad("world.", str(exc)) from None
@@ -238,10 +284,66 @@ def _camera(d: dict) -> CameraSpec:
         raise _Bad("camera.", str(exc)) from None
 
 
+_ERROR_SECTIONS = {  # section -> its keys (the fields of its camera_errors dataclass)
+    name: {f.name for f in dataclasses.fields(cls)}
+    for name, cls in (("depth", DepthError), ("blur", BlurError), ("latency", LatencyError),
+                      ("attitude", AttitudeError))
+}  # fmt: skip
+
+
+def _camera_errors(d: dict) -> CameraErrors | None:
+    """``camera_errors``: absent -> None (legacy); l515 / off; or a mapping of sections over the l515 values."""
+    if "camera_errors" not in d:
+        return None
+    e = d["camera_errors"]
+    if e is False or e == "off":
+        return CameraErrors.off()
+    if e == "l515" or e is True:
+        return CameraErrors.l515()
+    e = _map(e, "camera_errors", {"pixel_noise", *_ERROR_SECTIONS})
+    base = CameraErrors.l515()
+    kw = {}
+    for name, keys in _ERROR_SECTIONS.items():
+        if name not in e:
+            continue
+        sec = e[name]
+        if sec is False or sec == "off":
+            kw[name] = None
+            continue
+        sec = _map(sec, f"camera_errors.{name}", keys)
+        path = f"camera_errors.{name}."
+        vals = {k: _int(sec, k, path) if k == "max_samples" else _num(sec, k, path) for k in sec}
+        try:
+            kw[name] = dataclasses.replace(getattr(base, name), **vals)
+        except ValueError as exc:
+            raise _Bad(f"camera_errors.{name}.", str(exc)) from None
+    if "pixel_noise" in e:
+        sec = e["pixel_noise"]
+        if sec is False or sec == "off":
+            kw["pixel_noise_std_dn"] = 0.0
+        else:
+            sec = _map(sec, "camera_errors.pixel_noise", {"std_dn"})
+            kw["pixel_noise_std_dn"] = _num(sec, "std_dn", "camera_errors.pixel_noise.", base.pixel_noise_std_dn)
+    try:
+        return dataclasses.replace(base, **kw)
+    except ValueError as exc:
+        raise _Bad("camera_errors.", str(exc)) from None
+
+
+def _camera_errors_checked(d: dict) -> CameraErrors | None:
+    errors = _camera_errors(d)
+    legacy = {"rgb_noise_std", "depth_noise_std0_m", "depth_noise_std_per_m"} & set(d.get("camera") or {})
+    if errors is not None and legacy:
+        key = sorted(legacy)[0]
+        raise _Bad(f"camera.{key}", "is the legacy noise model; with camera_errors set the noise there instead")
+    return errors
+
+
 def scenario_from_dict(d, source: str = "<dict>", default_name: str = "scenario") -> Scenario:
     """Validate a scenario mapping; ScenarioError naming ``source`` and the key path."""
     try:
-        d = _map(d, "", {"name", "description", "duration_s", "seed", "world", "object", "vehicle", "camera"})
+        d = _map(d, "", {"name", "description", "duration_s", "seed", "world", "object", "vehicle", "camera",
+                         "camera_errors"})  # fmt: skip
         if not d:
             raise _Bad("", "is empty (needs at least object.motion)")
         v = _map(d.get("vehicle"), "vehicle", {"position_m", "yaw_rad"})
@@ -265,6 +367,7 @@ def scenario_from_dict(d, source: str = "<dict>", default_name: str = "scenario"
             vehicle_yaw_rad=_num(v, "yaw_rad", "vehicle.", 0.0),
             camera=_camera(d),
             source=source,
+            camera_errors=_camera_errors_checked(d),
         )
     except _Bad as exc:
         raise ScenarioError(f"scenario {source}: {exc}") from None

@@ -7,6 +7,12 @@ The same object sits behind the MAVLink server and can be flown in-process witho
     v.set_mode("OFFBOARD")                   # accepted once a setpoint arrived within 0.5 s
     v.step(0.01)                             # advance 10 ms (RK4 at the airframe's physics rate)
 
+Attitude estimate: with ``attitude_error`` (a ``sitl.camera_errors.AttitudeErrorProcess``) the
+autopilot's attitude estimate is ``R_wb_est = Exp(d) R_wb`` (d a slowly varying world-frame rotation
+vector, stepped at the autopilot rate); the autopilot controls on that estimate (as PX4 does on its
+EKF) and the MAVLink server reports it, while ``q_wb`` / ``R_wb`` / ``R_w_c`` stay the TRUE state (for
+the renderer and ground truth). Without it the estimate is the true attitude, bit for bit.
+
 Time is the vehicle's own simulated clock ``t_s``; ``step(dt_s)`` advances it by whole physics steps
 (dt_s is rounded to a multiple of the physics step; the remainder is carried over). The autopilot and
 the gimbal run at half the physics rate (250 Hz for 500 Hz physics, PX4 SITL's IMU rate).
@@ -20,10 +26,11 @@ import numpy as np
 
 from sitl.airframe import Airframe, load_airframe
 from sitl.autopilot import Autopilot, CommandResult
+from sitl.camera_errors import AttitudeErrorProcess, so3_log
 from sitl.dynamics import QuadrotorDynamics
-from sitl.gimbal import Gimbal
+from sitl.gimbal import Gimbal, camera_rotation_body
 from sitl.imu import Imu, ImuSample
-from sitl.rotations import quat_to_rot
+from sitl.rotations import matrix_to_quat, quat_to_rot
 
 CONTROL_DIVIDER = 2  # autopilot + gimbal run every CONTROL_DIVIDER physics steps
 
@@ -40,13 +47,16 @@ class SimVehicle:
         start_yaw_rad: float = 0.0,
         in_air: bool = False,
         gimbal_angles_rad=None,
+        attitude_error: AttitudeErrorProcess | None = None,
     ) -> None:
         """``in_air=True`` starts armed and hovering in AUTO.LOITER at ``start_pos_w_m`` (z must be above the
         ground clearance), rotors at hover speed, home on the ground below; otherwise disarmed on the
-        ground below ``start_pos_w_m`` (z raised to the ground clearance)."""
+        ground below ``start_pos_w_m`` (z raised to the ground clearance). ``attitude_error``: the error
+        process of the autopilot's attitude estimate (None = the estimate is exact)."""
         self.af = airframe if airframe is not None else load_airframe()
         if in_air and not start_pos_w_m[2] > self.af.ground_clearance_m + 1e-3:
             raise ValueError(f"in_air needs a start z above {self.af.ground_clearance_m} m, got {start_pos_w_m[2]}")
+        self.attitude_error = attitude_error
         self.dyn = QuadrotorDynamics(self.af)
         self.physics_dt_s = self.af.physics_dt_s
         self.t_s = 0.0
@@ -58,7 +68,7 @@ class SimVehicle:
         self.gimbal = Gimbal(self.af.gimbal, gimbal_angles_rad)
         self.imu = Imu(self.af.imu, rng if rng is not None else np.random.default_rng(0), self.af.gravity_m_s2)
         self.autopilot = Autopilot(self.af, home_pos_w_m=self.x[:3].copy())
-        self.autopilot.step(0.0, self.x, self.dyn.in_contact(self.x), self.control_dt_s)
+        self.autopilot.step(0.0, self._x_est(), self.dyn.in_contact(self.x), self.control_dt_s)
         if in_air:
             ap = self.autopilot
             ap.landed = False
@@ -66,7 +76,7 @@ class SimVehicle:
             ap._has_flown = True
             ap.home_pos_w_m = np.array([self.x[0], self.x[1], self.af.ground_clearance_m])
             ap.set_mode("AUTO.LOITER")
-            ap.step(0.0, self.x, False, self.control_dt_s)
+            ap.step(0.0, self._x_est(), False, self.control_dt_s)
         self._rotor_cmd = self.autopilot.last_rotor_cmd_rad_s.copy()
 
     @property
@@ -117,9 +127,54 @@ class SimVehicle:
         return self.gimbal.R_w_c(self.R_wb)
 
     @property
+    def omega_c_rad_s(self) -> np.ndarray:
+        """Angular velocity of the camera frame C in C (rad/s): the body rate plus the gimbal joints' rates."""
+        g = self.gimbal
+        R_b_c = g.R_b_c()
+        eps = 1e-4
+        R_b_c2 = camera_rotation_body(g.theta_rad + eps * g.rate_rad_s, g.axes)
+        return R_b_c.T @ self.x[10:13] + so3_log(R_b_c.T @ R_b_c2) / eps
+
+    @property
     def cam_pos_w_m(self) -> np.ndarray:
         """Camera position, eq. (2): the body position."""
         return self.pos_w_m
+
+    # ------------------------------------------------------------------ the autopilot's attitude estimate
+    @property
+    def R_err_w(self) -> np.ndarray:
+        """Error rotation of the attitude estimate (world frame): R_wb_est = R_err_w @ R_wb; identity when exact."""
+        return np.eye(3) if self.attitude_error is None else self.attitude_error.R_err_w()
+
+    @property
+    def attitude_error_w_rad(self) -> np.ndarray:
+        """The estimate's error as a world-frame rotation vector (rad; x, y tilt, z heading); zeros when exact."""
+        return np.zeros(3) if self.attitude_error is None else self.attitude_error.d_w_rad.copy()
+
+    @property
+    def q_wb_est(self) -> np.ndarray:
+        """The autopilot's attitude estimate (ENU/FLU, w x y z), as reported over MAVLink."""
+        if self.attitude_error is None:
+            return self.q_wb
+        q = matrix_to_quat(self.R_wb_est)
+        return -q if q[0] < 0 else q
+
+    @property
+    def R_wb_est(self) -> np.ndarray:
+        return self.R_err_w @ self.R_wb
+
+    @property
+    def R_w_c_est(self) -> np.ndarray:
+        """The camera rotation a companion computes from the attitude estimate and the gimbal angles."""
+        return self.gimbal.R_w_c(self.R_wb_est)
+
+    def _x_est(self) -> np.ndarray:
+        """The state the autopilot sees: the true one with the attitude estimate in place of q."""
+        if self.attitude_error is None:
+            return self.x
+        x = self.x.copy()
+        x[3:7] = self.q_wb_est
+        return x
 
     @property
     def armed(self) -> bool:
@@ -207,7 +262,10 @@ class SimVehicle:
 
     def _physics_step(self, h: float) -> None:
         if self._n_steps % CONTROL_DIVIDER == 0:
-            self._rotor_cmd = self.autopilot.step(self.t_s, self.x, self.dyn.in_contact(self.x), self.control_dt_s)
+            if self.attitude_error is not None and self._n_steps > 0:
+                self.attitude_error.step(self.control_dt_s)
+            self._rotor_cmd = self.autopilot.step(self.t_s, self._x_est(), self.dyn.in_contact(self.x),
+                                                  self.control_dt_s)  # fmt: skip
             self.gimbal.step(self.control_dt_s)
         self._v_prev = self.x[7:10]  # a view of the old state array (dyn.step returns a new one)
         self.x = self.dyn.step(self.x, self._rotor_cmd, h)

@@ -1,4 +1,4 @@
-"""Ground of the simulated world: the plane z = 0 with white (featureless) and textured areas.
+"""The simulated world: the ground plane z = 0 (white and textured areas) and boxes / walls standing on it.
 
 Entry points::
 
@@ -10,6 +10,7 @@ Entry points::
     world.pyramid                      # (texture, texture / 2, ...) cv2.pyrDown levels for the renderer
     world.is_textured(x_m, y_m)        # bool array: is the ground there feature-rich?
     world.textured_fraction()          # share of the extent that is textured
+    world.faces                        # the boxes' visible-side quads (Face), each with its texture pyramid
 
 Layout: the ``base`` kind covers the whole extent, then each :class:`Area` (an axis-aligned
 rectangle ``(x_min, x_max, y_min, y_max)`` in world metres) is painted over it in order, so a white
@@ -22,6 +23,15 @@ grey palette. That gives dense, well-separated corners at every viewing distance
 ~8 m without a periodic pattern (cell values are random), so KLT / descriptor matching does not
 alias. The texture is grey only, so a saturated object colour (the ground robot) is unique in the
 image. White is grey level ``WHITE`` (235); the textured areas never contain it.
+
+Boxes and walls (``WorldLayout.boxes``, :class:`Box`): axis-aligned boxes standing on the ground
+(``centre_m = (x, y)`` of the footprint, ``size_m = (sx, sy, sz)`` along x, y, z), a wall being a
+thin, tall box. Each box contributes its four sides and its top as planar textured quads
+(:class:`Face`; the bottom lies on the ground and is never seen). A face's texture is the same
+procedural grey pattern as the ground (``texture: textured``, seeded by the box's ``seed`` and the
+face index) or uniform white (``texture: white``), at ``BOX_M_PER_PX`` per texel, Lambert-shaded
+once per face (a constant factor of its normal against the renderer's light), so a textured face
+never reaches ``WHITE`` and white faces stay featureless.
 """
 
 from __future__ import annotations
@@ -37,6 +47,9 @@ import numpy as np
 #: camera's noise is not clipped away
 WHITE = 235
 KINDS = ("white", "textured")
+BOX_M_PER_PX = 0.01  # m per texel of box / wall face textures
+#: direction toward the light (world ENU), shared with the renderer's object shading
+LIGHT_W = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
 PYRAMID_LEVELS = 4  # texture mip levels (1, 1/2, 1/4, 1/8 resolution) against aliasing far away
 #: grey levels of the texture palette (high contrast, all below WHITE so white areas stay unique)
 _PALETTE = np.array([10, 40, 75, 110, 145, 180, 210], dtype=np.uint8)
@@ -62,14 +75,40 @@ class Area:
 
 
 @dataclass(frozen=True)
+class Box:
+    """An axis-aligned box standing on the ground: footprint centre ``centre_m = (x, y)`` (m, world ENU),
+    ``size_m = (sx, sy, sz)`` (m, along x, y and up), face texture kind and seed. A wall is a thin box."""
+
+    centre_m: tuple[float, float]
+    size_m: tuple[float, float, float]
+    texture: str = "textured"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.texture not in KINDS:
+            raise ValueError(f"texture must be one of {KINDS}, got {self.texture!r}")
+        if len(self.centre_m) != 2 or not all(math.isfinite(v) for v in self.centre_m):
+            raise ValueError(f"centre_m must be 2 finite numbers [x, y], got {self.centre_m}")
+        if len(self.size_m) != 3 or not all(math.isfinite(v) and 0.0 < v <= 100.0 for v in self.size_m):
+            raise ValueError(f"size_m must be 3 numbers in (0, 100] m [sx, sy, sz], got {self.size_m}")
+
+    def contains(self, points_w_m) -> np.ndarray:
+        """True for world points (N, 3) inside the box (faces included)."""
+        P = np.atleast_2d(np.asarray(points_w_m, dtype=float))
+        (cx, cy), (sx, sy, sz) = self.centre_m, self.size_m
+        return (np.abs(P[:, 0] - cx) <= sx / 2) & (np.abs(P[:, 1] - cy) <= sy / 2) & (P[:, 2] >= 0) & (P[:, 2] <= sz)
+
+
+@dataclass(frozen=True)
 class WorldLayout:
-    """Ground extent, texture resolution, base kind, the areas painted over it, texture seed."""
+    """Ground extent, texture resolution, base kind, the areas painted over it, texture seed; boxes on it."""
 
     extent_m: tuple[float, float, float, float] = (-12.0, 12.0, -12.0, 12.0)
     m_per_px: float = 0.01
     base: str = "white"
     areas: tuple[Area, ...] = field(default_factory=tuple)
     seed: int = 0
+    boxes: tuple[Box, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
         x0, x1, y0, y1 = self.extent_m
@@ -95,13 +134,34 @@ class WorldLayout:
 
 
 @dataclass(frozen=True, eq=False)
+class Face:
+    """One planar textured quad of a box (world ENU, m).
+
+    ``corners_w_m`` (4, 3): in order around the quad from the texture's origin corner, so that
+    ``corners[1] - corners[0]`` is the texture's column direction (u) and ``corners[3] - corners[0]``
+    its row direction (v); sides seen from outside have u to the right and v down. ``normal_w``
+    points out.
+    ``pyramid``: grey uint8 texture levels (halved per level, read-only); ``value`` is the constant
+    grey of a uniform (white) face, else None.
+    """
+
+    corners_w_m: np.ndarray
+    normal_w: np.ndarray
+    pyramid: tuple[np.ndarray, ...]
+    value: int | None
+    m_per_px: float
+
+
+@dataclass(frozen=True, eq=False)
 class World:
-    """The built ground: texture image and the layout it came from."""
+    """The built world: ground texture image, the layout it came from, and the boxes' faces."""
 
     layout: WorldLayout
     texture: np.ndarray  # (H, W) uint8, read-only
     texture_to_world: np.ndarray  # 3x3, texture px (u, v, 1) -> world (x_m, y_m, 1)
     pyramid: tuple[np.ndarray, ...] = ()  # texture, then halved (cv2.pyrDown) levels, read-only
+    faces: tuple[Face, ...] = ()
+    ground_uniform: bool = False  # the whole ground is WHITE (no textured area): no warp needed
 
     def is_textured(self, x_m, y_m) -> np.ndarray:
         return self.layout.is_textured(x_m, y_m)
@@ -141,7 +201,45 @@ def build_world(layout: WorldLayout) -> World:
         levels.append(cv2.pyrDown(levels[-1]))
     for level in levels:
         level.flags.writeable = False
-    return World(layout=layout, texture=tex, texture_to_world=A, pyramid=tuple(levels))
+    faces = tuple(f for i, b in enumerate(layout.boxes) for f in box_faces(b, i))
+    return World(layout=layout, texture=tex, texture_to_world=A, pyramid=tuple(levels), faces=faces,
+                 ground_uniform=not mask.any())  # fmt: skip
+
+
+def box_faces(box: Box, index: int = 0) -> list[Face]:
+    """The four sides and the top of ``box`` as textured quads (deterministic in ``box.seed`` and ``index``)."""
+    (cx, cy), (sx, sy, sz) = box.centre_m, box.size_m
+    x0, x1, y0, y1 = cx - sx / 2, cx + sx / 2, cy - sy / 2, cy + sy / 2
+    # (corners: top-left, top-right, bottom-right, bottom-left as seen from outside; normal)
+    quads = [
+        ([[x1, y0, sz], [x1, y1, sz], [x1, y1, 0.0], [x1, y0, 0.0]], [1.0, 0.0, 0.0]),  # east
+        ([[x1, y1, sz], [x0, y1, sz], [x0, y1, 0.0], [x1, y1, 0.0]], [0.0, 1.0, 0.0]),  # north
+        ([[x0, y1, sz], [x0, y0, sz], [x0, y0, 0.0], [x0, y1, 0.0]], [-1.0, 0.0, 0.0]),  # west
+        ([[x0, y0, sz], [x1, y0, sz], [x1, y0, 0.0], [x0, y0, 0.0]], [0.0, -1.0, 0.0]),  # south
+        ([[x0, y1, sz], [x1, y1, sz], [x1, y0, sz], [x0, y0, sz]], [0.0, 0.0, 1.0]),  # top (north up)
+    ]
+    s = BOX_M_PER_PX
+    out = []
+    for k, (corners, normal) in enumerate(quads):
+        c = np.array(corners, dtype=float)
+        n = np.array(normal)
+        w_px = max(2, round(np.linalg.norm(c[1] - c[0]) / s))
+        h_px = max(2, round(np.linalg.norm(c[3] - c[0]) / s))
+        shade = 0.75 + 0.25 * max(0.0, float(n @ LIGHT_W)) if k < 4 else 1.0  # room light: sides darker
+        if box.texture == "white":
+            value = int(round(WHITE * shade))
+            levels = [np.full((h_px, w_px), value, np.uint8)]
+        else:
+            value = None
+            tex = procedural_texture(h_px, w_px, s, np.random.default_rng([box.seed, index, k]))
+            levels = [cv2.convertScaleAbs(tex, alpha=shade)]
+            while len(levels) < PYRAMID_LEVELS and min(levels[-1].shape) >= 16:
+                levels.append(cv2.pyrDown(levels[-1]))
+        for level in levels:
+            level.flags.writeable = False
+        c.flags.writeable = False
+        out.append(Face(corners_w_m=c, normal_w=n, pyramid=tuple(levels), value=value, m_per_px=s))
+    return out
 
 
 def procedural_texture(h_px: int, w_px: int, m_per_px: float, rng: np.random.Generator) -> np.ndarray:

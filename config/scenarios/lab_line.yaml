@@ -1,0 +1,1 @@
+../../sitl/scenarios/lab_line.yaml
