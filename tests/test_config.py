@@ -74,6 +74,7 @@ MALFORMED = {
         "gimbal.joints.0",
     ),
     "duplicate_key": ("ot_mpc:\n  w_p: 1.0\n  w_p: 2.0\n", "duplicate key"),
+    "vio_zero_cov_scale": ("vio:\n  vision_cov_scale: 0.0\n", "vio.vision_cov_scale"),
 }
 
 

@@ -8,8 +8,9 @@ import pytest
 from slot_companion.config import load_config
 from slot_companion.evaluation.metrics import ate_rmse
 from slot_companion.evaluation.perception_bench import orbit_pose, run_perception
-from slot_companion.geometry import gimbal_rotation, rotation_angle
-from slot_companion.localization.visual_odometry import VisualOdometry
+from slot_companion.geometry import R_CV_C, euler_to_rot, gimbal_rotation, rotation_angle
+from slot_companion.localization.rgbd_frontend import RgbdFrontEnd
+from slot_companion.localization.visual_odometry import VisualOdometry, VoParams
 from slot_companion.perception.frames import Frame, Intrinsics
 
 CFG = load_config([])
@@ -63,6 +64,28 @@ def test_lost_on_blank_frames_then_recovers_with_grown_covariance():
     results = [vo.step(f, R) for f, _, R in frames[12:]]
     assert results[0].lost and results[0].reset_counter == est.reset_counter + 1  # re-anchored: a reset
     assert not results[-1].lost and results[-1].n_inliers >= CFG.perception.vo_min_inliers
+
+
+def test_front_end_anchor_moves_the_pose_and_its_covariance_rigidly():
+    """The one front end (VO: world anchor, VIO: keyframe-camera anchor): the same tracks, and the
+    anchored pose / covariance is the keyframe-relative one moved by the anchor (rotation A, offset a)."""
+    prm = VoParams.from_config(CFG)
+    own, world = RgbdFrontEnd(prm), RgbdFrontEnd(prm)
+    A, a = euler_to_rot(0.3, -0.2, 1.1) @ R_CV_C.T, np.array([1.0, -2.0, 0.5])
+    B = np.zeros((6, 6))
+    B[:3, :3] = B[3:, 3:] = A
+    n_meas = 0
+    for frame, _, _ in _frames("textured", np.arange(0, 1.0, 1 / 15)):
+        m0, m1 = own.measure(frame), world.measure(frame)
+        assert (m0.tracked, m0.n_tracked, m0.n_inliers) == (m1.tracked, m1.n_tracked, m1.n_inliers)
+        if m0.tracked:
+            n_meas += 1
+            np.testing.assert_allclose(m1.R_a_cv, A @ m0.R_a_cv, atol=1e-9)
+            np.testing.assert_allclose(m1.p_a_m, A @ m0.p_a_m + a, atol=1e-9)
+            np.testing.assert_allclose(m1.cov_6, B @ m0.cov_6 @ B.T, rtol=1e-6, atol=1e-15)
+            np.testing.assert_allclose(world.landmarks_a_m, own.landmarks_a_m @ A.T + a, atol=1e-9)
+        assert own.update_keyframe(frame, m0) == world.update_keyframe(frame, m1, (), A, a)
+    assert n_meas >= 10 and own.keyframe_id == world.keyframe_id >= 1
 
 
 def test_bad_inputs():

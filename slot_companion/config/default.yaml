@@ -148,6 +148,31 @@ perception:                       # object detector, features, feature map, visu
   vo_lost_pos_psd_m2_s: 0.25      # m^2/s, position variance growth per axis while tracking is lost [chosen: hand-set]
   frame_timeout_s: 0.5            # s without a frame before the source counts as stalled [chosen: hand-set]
 
+vio:                              # visual-inertial odometry (ESKF), docs/design/visual-inertial.md; front end = perception.vo_*
+  # IMU noise: continuous-time densities, body FLU; the values of sitl/airframes/default.yaml imu:
+  gyro_noise_density_rad_s_rthz: 2.0e-4    # rad/s/sqrt(Hz), gyro white noise [chosen: SITL airframe's, BMI088-class]
+  gyro_bias_walk_rad_s2_rthz: 2.0e-5       # rad/s^2/sqrt(Hz), gyro bias random walk [chosen: SITL airframe's, BMI088-class]
+  accel_noise_density_m_s2_rthz: 2.0e-3    # m/s^2/sqrt(Hz), accel white noise [chosen: SITL airframe's, BMI088-class]
+  accel_bias_walk_m_s3_rthz: 3.0e-4        # m/s^3/sqrt(Hz), accel bias random walk [chosen: SITL airframe's, BMI088-class]
+  init_still_s: 1.0               # s of still IMU that initializes gravity and gyro bias on the ground [chosen: the issue's first still second]
+  init_still_gyro_std_rad_s: 0.01 # rad/s, max per-axis gyro std over that window: 3x the noise per 250 Hz sample (3.2e-3) [chosen: that reason]
+  init_still_accel_std_m_s2: 0.1  # m/s^2, max per-axis accel std over that window: 3x the noise per 250 Hz sample (0.032) [chosen: that reason]
+  init_pos_std_m: 1.0e-3          # m, initial position std: the start point defines the frame [chosen: that reason]
+  init_vel_std_m_s: 0.02          # m/s, initial velocity std (still on the ground) [chosen: hand-set]
+  init_yaw_std_rad: 1.0e-3        # rad, initial yaw std: the start heading defines the frame [chosen: that reason]
+  init_accel_bias_std_m_s2: 0.02  # m/s^2, accel bias std (unobservable while still: it becomes tilt std / g) [chosen: hand-set, a calibrated accel]
+  init_gyro_bias_std_rad_s: 1.0e-3  # rad/s, gyro bias std of an explicit initialize() (the still start measures it) [chosen: hand-set]
+  keyframe_max_travel_m: 0.3      # m, new keyframe after this travel: relative-pose error 0.5 mm at 0.15 m, ~7 mm at 0.9 m; ATE 3.5 mm vs 5 mm without [measured here: NEES calibration on SITL renders]
+  vision_cov_scale: 16.0          # -, PnP covariance multiplier (landmark depth + KLT errors the pixel-noise model omits) [measured here: NEES calibration on SITL renders]
+  vision_pos_std_floor_m: 5.0e-4  # m, relative-position std floor per axis [chosen: hand-set]
+  vision_pos_std_per_m: 0.02      # m per m travelled from the keyframe, relative-position std (KLT drift) [measured here: NEES calibration on SITL renders]
+  vision_rot_std_floor_rad: 2.0e-4  # rad, relative-rotation std floor per axis [chosen: hand-set]
+  vision_rot_std_per_m: 4.0e-3    # rad per m travelled from the keyframe, relative-rotation std [measured here: NEES calibration on SITL renders]
+  gate_chi2: 40.0                 # 6-dof innovation gate, chi2_6 quantile 1 - 1e-7 [chosen: rejects only gross outliers]
+  frame_max_lag_s: 0.02           # s, a frame older than the filter state by more is ignored [chosen: below a 30 Hz frame period]
+  frame_timeout_s: 0.5            # s without a frame before the estimate counts as lost [chosen: = perception.frame_timeout_s]
+  max_imu_dt_s: 0.05              # s, a longer IMU gap is bridged with the last sample held, and counted [chosen: hand-set, 12 samples at 250 Hz]
+
 runtime:
   control_rate_hz: 100.0          # Hz, OT-MPC + SL-MPC loop and setpoint stream [paper]
   view_planner_rate_hz: 10.0      # Hz [chosen: hand-set]

@@ -248,6 +248,36 @@ class PerceptionConfig(_Section):
     frame_timeout_s: Pos
 
 
+class VioConfig(_Section):
+    """Visual-inertial odometry (ESKF on the IMU, keyframe-relative RGB-D poses); front end from ``perception``.
+
+    IMU terms are continuous-time densities, body FLU; gravity is ``vehicle.gravity_m_s2``.
+    """
+
+    gyro_noise_density_rad_s_rthz: Pos
+    gyro_bias_walk_rad_s2_rthz: Pos
+    accel_noise_density_m_s2_rthz: Pos
+    accel_bias_walk_m_s3_rthz: Pos
+    init_still_s: Pos
+    init_still_gyro_std_rad_s: Pos
+    init_still_accel_std_m_s2: Pos
+    init_pos_std_m: Pos
+    init_vel_std_m_s: Pos
+    init_yaw_std_rad: Pos
+    init_accel_bias_std_m_s2: Pos
+    init_gyro_bias_std_rad_s: Pos
+    keyframe_max_travel_m: Pos
+    vision_cov_scale: Pos
+    vision_pos_std_floor_m: NonNeg
+    vision_pos_std_per_m: NonNeg
+    vision_rot_std_floor_rad: NonNeg
+    vision_rot_std_per_m: NonNeg
+    gate_chi2: Pos
+    frame_max_lag_s: NonNeg
+    frame_timeout_s: Pos
+    max_imu_dt_s: Pos
+
+
 # --------------------------------------------------------------------------- runtime & links
 class RuntimeConfig(_Section):
     """Loop rates, low-level planner and state source. Naive chasing is ``ot_mpc.w_p: 0``."""
@@ -341,6 +371,7 @@ class Config(_Section):
     sl_mpc: SlMpcConfig
     pampc: PampcConfig
     perception: PerceptionConfig
+    vio: VioConfig
     runtime: RuntimeConfig
     mavlink: MavlinkConfig
     failsafe: FailsafeConfig

@@ -25,7 +25,9 @@ ENTRIES: dict[str, str] = {
     "pampc": "slot_companion.evaluation.planner_bench:pampc",
     "cycle": "slot_companion.evaluation.planner_bench:cycle",
     "perception": "slot_companion.evaluation.perception_bench:perception",
+    "vio": "slot_companion.evaluation.vio_bench:vio",
     "lockstep": "slot_companion.evaluation.lockstep:bench",
+    "perception_split": "slot_companion.evaluation.realtime_bench:perception_split",
 }
 
 

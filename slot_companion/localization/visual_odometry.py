@@ -1,10 +1,11 @@
 """RGB-D visual odometry: frame-to-keyframe KLT tracks + depth, PnP with RANSAC, attitude prior.
 
-Each keyframe stores Shi-Tomasi corners with depth as 3D landmarks in its own camera frame.
-Every new frame tracks those corners from the previous frame with pyramidal Lucas-Kanade (with
-a forward-backward check), solves the camera pose against the keyframe's landmarks with
-``cv2.solvePnPRansac`` and refines it on the inliers. When fewer than
-``vo_keyframe_min_tracked`` inliers remain, the frame becomes the next keyframe.
+The front end is :class:`~slot_companion.localization.rgbd_frontend.RgbdFrontEnd` (shared with
+the visual-inertial estimator): each keyframe stores Shi-Tomasi corners with depth as 3D
+landmarks, anchored in the world at the keyframe's estimated pose; every new frame tracks them
+with pyramidal Lucas-Kanade (forward-backward check) and solves its pose against them with
+``cv2.solvePnPRansac`` + LM. When fewer than ``vo_keyframe_min_tracked`` inliers remain, the
+frame becomes the next keyframe (after the attitude fusion below, at the fused pose).
 
 Uncertainty: the pose relative to the keyframe gets the covariance of the PnP least-squares
 problem (pixel noise from the inlier residuals); it adds to the keyframe's own covariance,
@@ -37,46 +38,13 @@ import cv2
 import numpy as np
 
 from ..geometry import R_CV_C, gimbal_rotation, is_rotation, rot_to_quat, skew
-from ..perception.features import Box, exclusion_mask, extract_features
+from ..perception.features import Box
 from ..perception.frames import Frame
+from .rgbd_frontend import RgbdFrontEnd, VoParams
 
-_LK_WIN = (9, 9)
-_LK_LEVELS = 3
-_LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
-_FB_MAX_PX = 1.0  # forward-backward tracking error above which a track is dropped
-_RANSAC_ITERS = 100
-_MIN_PIXEL_STD = 0.2  # px, floor of the pixel noise used for the pose covariance
+__all__ = ["VisualOdometry", "VoEstimate", "VoParams"]
+
 _VEL_WINDOW_S = 0.2
-
-
-@dataclass(frozen=True)
-class VoParams:
-    """Parameters of :class:`VisualOdometry` (see ``perception`` in default.yaml)."""
-
-    max_corners: int = 300
-    corner_quality: float = 0.01
-    corner_min_distance_px: float = 8.0
-    corner_min_eigenvalue: float = 1e-3
-    depth_min_m: float = 0.25
-    depth_max_m: float = 9.0
-    min_inliers: int = 15
-    ransac_reproj_px: float = 2.0
-    keyframe_min_tracked: int = 80
-    attitude_prior_std_rad: tuple[float, float] = (0.01, 0.03)
-    lost_pos_psd_m2_s: float = 0.25
-
-    @classmethod
-    def from_config(cls, cfg) -> VoParams:
-        """From a full :class:`slot_companion.config.Config`."""
-        p, c = cfg.perception, cfg.camera
-        return cls(
-            max_corners=p.max_corners, corner_quality=p.corner_quality,
-            corner_min_distance_px=p.corner_min_distance_px, corner_min_eigenvalue=p.corner_min_eigenvalue,
-            depth_min_m=c.depth_min_m, depth_max_m=c.depth_max_m,
-            min_inliers=p.vo_min_inliers, ransac_reproj_px=p.vo_ransac_reproj_px,
-            keyframe_min_tracked=p.vo_keyframe_min_tracked,
-            attitude_prior_std_rad=tuple(p.vo_attitude_prior_std_rad), lost_pos_psd_m2_s=p.vo_lost_pos_psd_m2_s,
-        )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -119,14 +87,6 @@ def _exp(w: np.ndarray) -> np.ndarray:
     return cv2.Rodrigues(np.asarray(w, float).reshape(3, 1))[0]
 
 
-def _skew_rows(v: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) skew matrices of the rows of v (N, 3)."""
-    S = np.zeros((len(v), 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
-    return S
-
-
 def _log(R: np.ndarray) -> np.ndarray:
     return cv2.Rodrigues(np.asarray(R, float))[0].reshape(3)
 
@@ -136,6 +96,7 @@ class VisualOdometry:
 
     def __init__(self, params: VoParams) -> None:
         self.params = params
+        self.front = RgbdFrontEnd(params)
         self.reset_counter = -1
         self.reset(0.0, np.zeros(3), np.eye(3))
 
@@ -151,13 +112,9 @@ class VisualOdometry:
         self._p_w = np.asarray(p_w_m, float).reshape(3).copy()
         self._R_w_cv = np.asarray(R_w_c, float) @ R_CV_C.T  # OpenCV camera frame -> world
         self._cov = np.zeros((6, 6)) if cov_6 is None else np.asarray(cov_6, float).copy()
-        self._kf = None  # keyframe: dict(p_w, R_w_cv, cov, X_cv (N,3), X_w (N,3) landmarks in the world, id)
-        self._kf_count = 0
-        self._track_uv = np.zeros((0, 2), np.float32)
-        self._track_idx = np.zeros(0, np.int64)
-        self._prev_gray: np.ndarray | None = None
-        self._rvec = np.zeros((3, 1))
-        self._tvec = np.zeros((3, 1))
+        self.front.reset()  # keyframes are anchored in the world at (p_w, R_w_cv) when taken
+        self._kf_p_w = self._p_w.copy()  # the keyframe's world position (m) and 6x6 covariance
+        self._kf_cov = self._cov.copy()
         self._lost = False
         self._initialized = False
         self._cov_rel_p: np.ndarray | None = None
@@ -185,127 +142,41 @@ class VisualOdometry:
             if Rp.shape == (3, 3) and np.all(np.isfinite(Rp)) and is_rotation(Rp, 1e-3):
                 U, _, Vt = np.linalg.svd(Rp)  # re-orthonormalize (float32 / rounded inputs)
                 prior = (U @ Vt) @ R_CV_C.T
-        gray = frame.gray
-        K = frame.intrinsics.K
-        n_inl, n_tracked, inlier_w = 0, 0, np.zeros((0, 3))
-        tracked = False
-        if self._kf is not None and len(self._track_idx) and self._prev_gray is not None:
-            uv, idx = self._track(gray, frame, exclude_boxes)
-            n_tracked = len(idx)
-            res = self._solve(idx, uv, K) if n_tracked >= max(prm.min_inliers, 6) else None
-            if res is not None:
-                R_w_cv, p_w, inl, cov_rel = res
-                self._apply(R_w_cv, p_w, cov_rel)
-                self._track_uv, self._track_idx = uv[inl], idx[inl]
-                n_inl = int(inl.sum())
-                inlier_w = self._kf["X_w"][self._track_idx]
-                tracked = True
-        if not tracked:  # dead reckoning: hold the position, grow its uncertainty
+        m = self.front.measure(frame, exclude_boxes)  # the pose against the world-anchored keyframe
+        tracked = m.tracked
+        n_inl, inlier_w = m.n_inliers, np.zeros((0, 3))
+        if tracked:
+            self._apply(m.R_a_cv, m.p_a_m, m.cov_6)
+            inlier_w = self.front.landmarks_a_m
+        else:  # dead reckoning: hold the position, grow its uncertainty
             self._cov[:3, :3] += np.eye(3) * prm.lost_pos_psd_m2_s * dt
             self._cov_rel_p = None
         if prior is not None:
             self._fuse_attitude(prior, full=not tracked)
-        self._prev_gray = gray
-        if not tracked or n_inl < prm.keyframe_min_tracked:
-            made = self._new_keyframe(frame, gray, exclude_boxes)
-            if not made and not tracked:
-                self._kf = None
-            if made and first:  # the first frame after a reset defines the start pose
-                n_inl, inlier_w = len(self._track_idx), self._kf["X_w"]
-                tracked = True
-            elif made and not tracked:  # re-anchored at a dead-reckoned pose: a jump for the EKF
+        if self.front.update_keyframe(frame, m, exclude_boxes, self._R_w_cv, self._p_w):
+            self._kf_p_w, self._kf_cov = self._p_w.copy(), self._cov.copy()
+            if first:  # the first frame after a reset defines the start pose
+                inlier_w = self.front.landmarks_a_m
+                n_inl, tracked = len(inlier_w), True
+            elif not tracked:  # re-anchored at a dead-reckoned pose: a jump for the EKF
                 self.reset_counter += 1
         self._lost = not tracked
         v, cov_v = self._velocity(frame.t_s)
         q = 0 if self._lost else int(100.0 * min(1.0, n_inl / (2.0 * prm.keyframe_min_tracked)))
         return VoEstimate(
             t_s=frame.t_s, p_w_m=self._p_w.copy(), R_w_c=self._R_w_cv @ R_CV_C, v_w_m_s=v,
-            cov_6=0.5 * (self._cov + self._cov.T), cov_v=cov_v, n_inliers=n_inl, n_tracked=n_tracked,
-            lost=self._lost, reset_counter=self.reset_counter, keyframe_id=self._kf_count,
+            cov_6=0.5 * (self._cov + self._cov.T), cov_v=cov_v, n_inliers=n_inl, n_tracked=m.n_tracked,
+            lost=self._lost, reset_counter=self.reset_counter, keyframe_id=self.front.keyframe_id,
             quality_pct=q, points_w_m=inlier_w,
         )  # fmt: skip
 
     # ------------------------------------------------------------------------------ internals
-    def _track(self, gray, frame: Frame, exclude_boxes: Sequence[Box]) -> tuple[np.ndarray, np.ndarray]:
-        p0 = self._track_uv.reshape(-1, 1, 2)
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev_gray, gray, p0, None, winSize=_LK_WIN, maxLevel=_LK_LEVELS,
-                                             criteria=_LK_CRITERIA)  # fmt: skip
-        p0b, stb, _ = cv2.calcOpticalFlowPyrLK(gray, self._prev_gray, p1, None, winSize=_LK_WIN, maxLevel=_LK_LEVELS,
-                                               criteria=_LK_CRITERIA)  # fmt: skip
-        p1 = p1.reshape(-1, 2)
-        ok = (st.reshape(-1) == 1) & (stb.reshape(-1) == 1)
-        ok &= np.linalg.norm(p0b.reshape(-1, 2) - p0.reshape(-1, 2), axis=1) < _FB_MAX_PX
-        w, h = frame.intrinsics.width_px, frame.intrinsics.height_px
-        ok &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
-        if exclude_boxes:
-            mask = exclusion_mask((h, w), exclude_boxes)
-            ui = np.clip(np.rint(p1[:, 0]).astype(int), 0, w - 1)
-            vi = np.clip(np.rint(p1[:, 1]).astype(int), 0, h - 1)
-            ok &= mask[vi, ui] > 0
-        return p1[ok].astype(np.float32), self._track_idx[ok]
-
-    def _solve(self, idx: np.ndarray, uv: np.ndarray, K: np.ndarray):
-        """PnP RANSAC + LM refinement of keyframe landmarks ``idx`` seen at ``uv``.
-
-        (R_w_cv, p_w, inlier mask, 6x6 covariance in world) or None.
-        """
-        prm = self.params
-        X_cv = self._kf["X_cv"][idx]
-        try:
-            ok, rvec, tvec, inl = cv2.solvePnPRansac(
-                X_cv, uv, K, None, self._rvec.copy(), self._tvec.copy(), useExtrinsicGuess=True,
-                iterationsCount=_RANSAC_ITERS, reprojectionError=prm.ransac_reproj_px, confidence=0.999,
-                flags=cv2.SOLVEPNP_SQPNP,
-            )  # fmt: skip
-        except cv2.error:
-            return None
-        if not ok or inl is None or len(inl) < max(prm.min_inliers, 6):
-            return None
-        mask = np.zeros(len(X_cv), bool)
-        mask[inl.reshape(-1)] = True
-        rvec, tvec = cv2.solvePnPRefineLM(X_cv[mask], uv[mask], K, None, rvec, tvec)
-        R_ck = cv2.Rodrigues(rvec)[0]
-        p = X_cv @ R_ck.T + tvec.reshape(3)
-        z = p[:, 2]
-        if not np.all(np.isfinite(p)):
-            return None
-        proj = np.stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]], axis=1)
-        r = proj - uv
-        mask = (z > 0) & (np.linalg.norm(r, axis=1) < prm.ransac_reproj_px)
-        n = int(mask.sum())
-        if n < max(prm.min_inliers, 6):
-            return None
-        self._rvec, self._tvec = rvec, tvec
-        # covariance of the current pose (world position, world rotation), keyframe landmarks fixed
-        sigma2 = max(float(np.sum(r[mask] ** 2)) / max(2 * n - 6, 1), _MIN_PIXEL_STD**2)
-        pc, zc = p[mask], z[mask]
-        fx, fy = K[0, 0], K[1, 1]
-        Jpi = np.zeros((n, 2, 3))
-        Jpi[:, 0, 0] = fx / zc
-        Jpi[:, 0, 2] = -fx * pc[:, 0] / zc**2
-        Jpi[:, 1, 1] = fy / zc
-        Jpi[:, 1, 2] = -fy * pc[:, 1] / zc**2
-        R_w_cv = self._kf["R_w_cv"] @ R_ck.T
-        p_w = self._kf["p_w"] - R_w_cv @ tvec.reshape(3)
-        X_w = self._kf["X_w"][idx[mask]]
-        Rt = R_w_cv.T
-        J = np.empty((n, 2, 6))
-        J[:, :, :3] = Jpi @ (-Rt)
-        J[:, :, 3:] = Jpi @ (Rt @ _skew_rows(X_w - p_w))
-        J = J.reshape(-1, 6)
-        info = J.T @ J / sigma2
-        try:
-            cov_rel = np.linalg.inv(info + 1e-12 * np.eye(6))
-        except np.linalg.LinAlgError:
-            return None
-        return R_w_cv, p_w, mask, cov_rel
-
     def _apply(self, R_w_cv: np.ndarray, p_w: np.ndarray, cov_rel: np.ndarray) -> None:
-        kf = self._kf
+        """The measured world pose; covariance = the keyframe's, moved along the lever arm, + the PnP's."""
         self._R_w_cv, self._p_w = R_w_cv, p_w
         A = np.eye(6)
-        A[:3, 3:] = -skew(self._p_w - kf["p_w"])
-        self._cov = A @ kf["cov"] @ A.T + cov_rel
+        A[:3, 3:] = -skew(self._p_w - self._kf_p_w)
+        self._cov = A @ self._kf_cov @ A.T + cov_rel
         self._cov_rel_p = cov_rel[:3, :3]
 
     def _fuse_attitude(self, R_w_cv_prior: np.ndarray, full: bool) -> None:
@@ -326,27 +197,6 @@ class VisualOdometry:
         self._p_w = self._p_w + dx[:3]
         self._R_w_cv = _exp(dx[3:]) @ self._R_w_cv
         self._cov = P - Kg @ P[3:, :]
-
-    def _new_keyframe(self, frame: Frame, gray: np.ndarray, exclude_boxes: Sequence[Box]) -> bool:
-        """Make this frame the keyframe if it has enough corners with depth; keeps current tracks otherwise."""
-        prm = self.params
-        f = extract_features(
-            gray, frame.depth_mm, frame.intrinsics, prm.max_corners, prm.corner_quality, prm.corner_min_distance_px,
-            prm.corner_min_eigenvalue, (prm.depth_min_m, prm.depth_max_m), exclude_boxes,
-        )  # fmt: skip
-        if len(f) < prm.min_inliers:
-            return False
-        uv, X_cv = f.uv_px.astype(np.float32), f.p_cv_m
-        self._kf_count += 1
-        self._kf = {
-            "p_w": self._p_w.copy(), "R_w_cv": self._R_w_cv.copy(), "cov": self._cov.copy(), "X_cv": X_cv,
-            "X_w": X_cv @ self._R_w_cv.T + self._p_w, "id": self._kf_count,
-        }  # fmt: skip
-        self._track_uv = uv
-        self._track_idx = np.arange(len(uv))
-        self._rvec = np.zeros((3, 1))
-        self._tvec = np.zeros((3, 1))
-        return True
 
     def _velocity(self, t_s: float) -> tuple[np.ndarray | None, np.ndarray | None]:
         """World velocity (m/s) from the pose over the last ~0.2 s and its covariance; None when lost."""

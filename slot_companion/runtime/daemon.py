@@ -138,7 +138,7 @@ class CompanionDaemon:
         pipeline,
         link,
         *,
-        frame_source=None,
+        camera_url: str | None = None,
         frame_clock: str = "local",
         flight_log: FlightLog | None = None,
         mission: Mission | None = None,
@@ -150,7 +150,7 @@ class CompanionDaemon:
         self.start_mode = start_mode or config.runtime.start_mode
         if self.start_mode not in ("pilot", "auto"):
             raise ValueError(f"start_mode must be 'pilot' or 'auto', got {self.start_mode!r}")
-        self.frame_source = frame_source
+        self.camera_url = camera_url
         self.flight_log, self.mission = flight_log, mission or Mission()
         self.notifier = notifier or SystemdNotifier({})
         self.clock = clock
@@ -161,7 +161,7 @@ class CompanionDaemon:
         self.hover = HoverThrustEstimator(config.vehicle.hover_thrust, config.hover_thrust, config.vehicle.gravity_m_s2)
         self.streamer = SetpointStreamer(config, link, self.telemetry, self.counters, clock, self.t0, self.hover)
         self.control = ControlLoop(config, pipeline, link, self.telemetry, self.streamer, self.counters, clock,
-                                   self.t0, flight_log, frame_source, frame_clock)  # fmt: skip
+                                   self.t0, flight_log, camera_url, frame_clock)  # fmt: skip
         self.timings: dict[str, float] = {}
         self.phase = "init"
         self._stop = asyncio.Event()
@@ -309,7 +309,7 @@ class CompanionDaemon:
                        asyncio.create_task(self._watchdog_task(), name="watchdog"),
                        asyncio.create_task(self._autopilot_watch_task(), name="autopilot-watch"),
                        asyncio.create_task(self.streamer.run(), name="setpoints")]  # fmt: skip
-        if self.frame_source is not None:
+        if self.camera_url:
             self._tasks.append(asyncio.create_task(self.control.camera(), name="camera"))
         seq = sequencer_for(self)
         result = MissionResult("error")

@@ -1,7 +1,7 @@
 """Control scheduling: the camera intake and the control loop that runs ``Pipeline.step`` in one worker thread.
 
-- Perception at the camera rate, in its own thread, off the control path: ``FrameSource.read`` then
-  ``pipeline.perceive`` (detector, VO, feature map) with the newest vehicle state -> an immutable
+- Perception at the camera rate, in its own process, off the control path (:mod:`.perception_worker`):
+  the camera -> detector, VO, feature map with the newest vehicle state -> an immutable
   :class:`~.perception_stage.PerceptionSnapshot` stamped with the frame time (SITL frames carry the
   simulator's clock and are mapped through TIMESYNC like telemetry; other sources use our clock). The
   control cycle takes the snapshots that arrived since the last cycle; it never waits for a frame.
@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import logging
 import math
@@ -31,8 +32,8 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 from ..mavlink.vision_messages import vo_messages
-from ..perception.frames import FrameCorrupt, FrameSourceClosed, FrameStalled
 from .flight_log import jsonable
+from .perception_worker import PerceptionProcess
 from .pipeline import CycleInputs, CycleOutputs
 from .telemetry import autopilot_time_to_local, predict_state
 
@@ -43,16 +44,17 @@ VIEW_SLOT_MARGIN_S = 0.001  # s of slack kept beyond the view planner's budget b
 
 class ControlLoop:
     def __init__(self, cfg, pipeline, link, telemetry, streamer, counters, clock: Callable[[], float], t0: float,
-                 flight_log=None, frame_source=None, frame_clock: str = "local") -> None:  # fmt: skip
+                 flight_log=None, camera_url: str | None = None, frame_clock: str = "local") -> None:  # fmt: skip
         if frame_clock not in ("local", "autopilot"):
             raise ValueError(f"frame_clock must be 'local' or 'autopilot', got {frame_clock!r}")
         self.cfg, self.pipeline, self.link, self.telemetry = cfg, pipeline, link, telemetry
         self.streamer, self.counters, self.clock, self.t0 = streamer, counters, clock, t0
-        self.flight_log, self.frame_source, self.frame_clock = flight_log, frame_source, frame_clock
+        self.flight_log, self.camera_url, self.frame_clock = flight_log, camera_url, frame_clock
         self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pipeline")
         self.solve: asyncio.Future | None = None
         self.solve_started_t = -math.inf  # when the running (or last) cycle was handed to the worker
         self.snapshots: deque = deque(maxlen=8)  # perception snapshots not yet taken by a cycle
+        self.perception_worker: PerceptionProcess | None = None
         self.last_tick = -math.inf
         self.next_tick_t = math.inf  # when the control loop wakes next
         self.last_output_t = -math.inf  # when the last cycle without a pipeline error ended
@@ -64,46 +66,56 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ camera
     async def camera(self) -> None:
-        """Read frames and perceive each in the ``perception`` thread; publish the snapshots."""
+        """Run the perception process on ``camera_url`` and take its snapshots as they come (never blocking)."""
+        worker = PerceptionProcess(self.cfg, self.camera_url)
+        worker.start()
         loop = asyncio.get_running_loop()
-        worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception")
-        try:
-            while True:
-                try:
-                    snap = await loop.run_in_executor(worker, self._read_and_perceive)
-                except FrameStalled:
-                    self.counters.frame_stalls += 1
-                    continue
-                except FrameCorrupt:
-                    self.counters.frame_errors += 1
-                    continue
-                except FrameSourceClosed as exc:
-                    self.counters.frame_errors += 1
-                    (log.warning if self.link.autopilot.known else log.debug)("camera: %s", exc)
-                    await asyncio.sleep(1.0)
-                    continue
-                if snap is None:
-                    continue
-                if len(self.snapshots) == self.snapshots.maxlen:
-                    self.counters.frames_skipped += 1
-                self.snapshots.append(snap)
-        finally:
-            worker.shutdown(wait=False, cancel_futures=True)
+        gone = asyncio.Event()
 
-    def _read_and_perceive(self):
-        """In the perception thread: the next frame (on our clock) -> a snapshot; None without a vehicle state."""
-        frame = self.frame_source.read(self.cfg.perception.frame_timeout_s)
+        def readable() -> None:
+            try:
+                while worker.poll():
+                    self._on_perception(*worker.recv())
+            except (EOFError, OSError):
+                loop.remove_reader(worker.fileno())
+                gone.set()
+
+        self.perception_worker = worker
+        loop.add_reader(worker.fileno(), readable)
+        try:
+            await gone.wait()
+            log.error("the perception process ended (exit code %s): no more frames", worker.proc.exitcode)
+            self.counters.frame_errors += 1
+        finally:
+            with contextlib.suppress(ValueError, OSError):
+                loop.remove_reader(worker.fileno())
+            self.perception_worker = None
+            await loop.run_in_executor(None, worker.close)
+
+    def _on_perception(self, kind: str, payload) -> None:
+        """A message of the perception process, in the event loop: a snapshot (frame clock -> ours) or a
+        camera problem (counted)."""
+        c = self.counters
+        if kind == "stalled":
+            c.frame_stalls += 1
+            return
+        if kind in ("corrupt", "closed"):
+            c.frame_errors += 1
+            if kind == "closed":
+                (log.warning if self.link.autopilot.known else log.debug)("camera: %s", payload)
+            return
+        c.frames += 1
+        if kind != "snapshot":
+            return
+        snap = payload
         if self.frame_clock == "autopilot":
-            t = autopilot_time_to_local(self.link, frame.t_s, self.clock(), max_early_s=1.0)
-            frame = dataclasses.replace(frame, t_s=t)
-        self.counters.frames += 1
-        state = self.telemetry.vehicle_state()
-        if state is None:
-            return None
-        snap = self.pipeline.perceive(frame, state)
-        if snap is not None:
-            self.counters.perceive_ms.append(snap.process_s * 1e3)
-        return snap
+            t = autopilot_time_to_local(self.link, snap.t_s, self.clock(), max_early_s=1.0)
+            vo = None if snap.vo is None else dataclasses.replace(snap.vo, t_s=t)
+            snap = dataclasses.replace(snap, t_s=t, vo=vo, info={**snap.info, "t_s": t})
+        c.perceive_ms.append(snap.process_s * 1e3)
+        if len(self.snapshots) == self.snapshots.maxlen:
+            c.frames_skipped += 1
+        self.snapshots.append(snap)
 
     # ------------------------------------------------------------------ control
     async def run(self) -> None:
@@ -121,6 +133,8 @@ class ControlLoop:
                 snaps = tuple(self.snapshots)
                 self.snapshots.clear()
                 state = self.telemetry.vehicle_state()
+                if state is not None and self.perception_worker is not None:
+                    self.perception_worker.set_state(state.pos_w_m, state.q_wb, state.gimbal_angles_rad)
                 t_plan = now + self.cfg.runtime.solve_time_s  # the instant this cycle's output reaches the wire
                 ages = None
                 if state is not None:

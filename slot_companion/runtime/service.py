@@ -61,10 +61,11 @@ async def serve(
     from ..perception.sources import open_frame_source
 
     link = MavlinkLink.from_config(config.mavlink, url)  # bad URLs and keys fail here, before any work
-    source = None
-    if camera_url and camera_url != "none":
-        source = open_frame_source(camera_url, Intrinsics.from_config(config.camera),
-                                   timeout_s=config.perception.frame_timeout_s)  # fmt: skip
+    if camera_url == "none":
+        camera_url = None
+    if camera_url:  # a bad camera URL fails here, before anything flies; the perception process opens its own
+        open_frame_source(camera_url, Intrinsics.from_config(config.camera),
+                          timeout_s=config.perception.frame_timeout_s).close()  # fmt: skip
     if pipeline is None:
         from .pipeline import Pipeline
 
@@ -82,7 +83,7 @@ async def serve(
     try:
         await link.start()
         daemon = CompanionDaemon(
-            config, pipeline, link, frame_source=source, frame_clock=frame_clock_for(camera_url or ""),
+            config, pipeline, link, camera_url=camera_url, frame_clock=frame_clock_for(camera_url or ""),
             flight_log=flight_log, mission=mission, notifier=notifier, start_mode=mode,
         )  # fmt: skip
         if install_signal_handlers:
@@ -97,8 +98,6 @@ async def serve(
         notifier.notify("STOPPING=1")
         notifier.close()
         await link.close()
-        if source is not None:
-            source.close()
         flight_log.close()
     return result, str(flight_log.path)
 

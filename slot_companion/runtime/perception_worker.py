@@ -1,0 +1,108 @@
+"""The perception stage in its own process: it reads the camera itself and perceives each frame beside the
+control cycle, on the other core, without sharing the control process's interpreter lock.
+
+Measured here (2 cores, the machine loaded by other work, load average ~2): with perception in a thread
+of the control process the control cycle took median 5.6 ms, p99 10.4 ms (perception 13.0 ms median);
+with perception in a process, 4.5 ms, p99 8.1 ms (perception 8.5 ms); 4.4 ms, p99 5.8 ms without
+perception (docs/results/realtime.md).
+
+The parent shares the newest vehicle state (position, attitude, gimbal angles; world ENU, body FLU) in a
+small shared array; the child (``_main``) builds a :class:`~.perception_stage.PerceptionStage` from the
+configuration, opens the camera URL, and for each frame sends ``("snapshot", PerceptionSnapshot)`` through
+a pipe, or ``("stalled" | "corrupt" | "closed", text)``. Snapshots carry the frame's own clock; the parent
+maps them to its own (:meth:`ControlLoop.camera`).
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import time
+
+import numpy as np
+
+STATE_WAIT_S = 0.05  # s the child waits for a first vehicle state before dropping a frame
+
+
+class PerceptionProcess:
+    def __init__(self, config, camera_url: str) -> None:
+        ctx = mp.get_context("spawn")  # a fresh interpreter: no threads or sockets of the parent inherited
+        self.n_g = config.gimbal.n_g
+        self._state = ctx.Array("d", 1 + 3 + 4 + self.n_g)  # valid flag, pos, q_wb, gimbal angles
+        self._recv, send = ctx.Pipe(duplex=False)
+        self._stop = ctx.Event()
+        self.proc = ctx.Process(target=_main, args=(config, camera_url, self._state, send, self._stop),
+                                name="slot-perception", daemon=True)  # fmt: skip
+        self._send_end = send
+
+    def start(self) -> None:
+        self.proc.start()
+        self._send_end.close()  # the child holds it; a dead child then shows as EOF here
+
+    def fileno(self) -> int:
+        return self._recv.fileno()
+
+    def set_state(self, pos_w_m, q_wb, gimbal_rad) -> None:
+        """The vehicle state the next frame is perceived with (ignored unless finite)."""
+        v = np.concatenate([[1.0], pos_w_m, q_wb, gimbal_rad]).astype(float)
+        if v.shape[0] != len(self._state) or not np.all(np.isfinite(v)):
+            return
+        with self._state.get_lock():
+            self._state[:] = v.tolist()
+
+    def poll(self) -> bool:
+        return self._recv.poll()
+
+    def recv(self):
+        """The next message (``EOFError`` when the child is gone)."""
+        return self._recv.recv()
+
+    def close(self) -> None:
+        self._stop.set()
+        self.proc.join(2.0)
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(2.0)
+        self._recv.close()
+
+
+def _main(config, camera_url: str, state, send, stop) -> None:
+    """The child: camera -> perception stage -> snapshots to the parent, until ``stop`` or the parent is gone."""
+    from ..perception.frames import FrameCorrupt, FrameSourceClosed, FrameStalled, Intrinsics
+    from ..perception.sources import open_frame_source
+    from .perception_stage import PerceptionStage
+
+    n_g = config.gimbal.n_g
+    stage = PerceptionStage(config)
+    source = open_frame_source(camera_url, Intrinsics.from_config(config.camera),
+                               timeout_s=config.perception.frame_timeout_s)  # fmt: skip
+    try:
+        while not stop.is_set():
+            try:
+                frame = source.read(config.perception.frame_timeout_s)
+            except FrameStalled as exc:
+                send.send(("stalled", str(exc)))
+                continue
+            except FrameCorrupt as exc:
+                send.send(("corrupt", str(exc)))
+                continue
+            except FrameSourceClosed as exc:
+                send.send(("closed", str(exc)))
+                stop.wait(1.0)
+                continue
+            with state.get_lock():
+                s = np.array(state[:], float)
+            t_wait = time.monotonic() + STATE_WAIT_S
+            while s[0] != 1.0 and time.monotonic() < t_wait and not stop.is_set():
+                time.sleep(0.005)
+                with state.get_lock():
+                    s = np.array(state[:], float)
+            if s[0] != 1.0 or not math.isfinite(frame.t_s):
+                send.send(("no_state", ""))
+                continue
+            snap = stage.process(frame, s[1:4], s[4:8], s[8:8 + n_g])
+            send.send(("snapshot", snap))
+    except (BrokenPipeError, EOFError, KeyboardInterrupt):
+        pass  # the parent is gone or stopping
+    finally:
+        source.close()
