@@ -150,7 +150,7 @@ def test_the_pilot_hands_over_takes_back_and_the_service_stops(tmp_path):
         elif first:
             break
     seen = [_in_image(r["cam_pos_w_m"], r["R_w_c"], r["object_pos_w_m"], cfg.camera) for r in first[100:]]
-    # measured 0.83 (a loaded machine, other test runs beside it) to 1.0 (quiet) after the first 2 s
+    # measured 0.83 (other test runs beside it) and 0.84 (quiet, load average 0.6) after the first 2 s
     assert np.mean(seen) >= 0.75, np.mean(seen)
     print(f"pilot mode: {n_track} attitude and {n_hold} hold setpoints in {t_pos - t_off1:.1f} s; first hold "
           f"{(holds[0][0] - t_pos) * 1e3:.1f} ms after the POSCTL heartbeat; object in image "
