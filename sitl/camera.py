@@ -282,14 +282,9 @@ class Camera:
             if face.normal_w @ (p - cw[0]) <= 1e-9:
                 continue  # back face (or seen edge-on)
             fcv = (cw - p) @ R_cv_w.T
-            if np.all(fcv[:, 2] < _NEAR_M):
+            P = _near_clipped(fcv)
+            if P is None:
                 continue
-            if np.all(fcv[:, 2] >= _NEAR_M):
-                P = fcv
-            else:
-                P = np.asarray(_clip_polygon([tuple(x) for x in fcv], lambda *X: X[2] - _NEAR_M))
-                if len(P) < 3:
-                    continue
             u = fx * P[:, 0] / P[:, 2] + cx
             v = fy * P[:, 1] / P[:, 2] + cy
             u0, v0 = max(int(math.floor(u.min())), 0), max(int(math.floor(v.min())), 0)
@@ -405,12 +400,9 @@ class Camera:
             if n_w @ (p_w_m - corners_w[face[0]]) <= 1e-9:
                 continue  # back face
             fcv = corners_cv[list(face)]
-            if np.all(fcv[:, 2] >= _NEAR_M):
-                P = fcv
-            else:
-                P = np.asarray(_clip_polygon([tuple(x) for x in fcv], lambda *X: X[2] - _NEAR_M))
-                if len(P) < 3:
-                    continue
+            P = _near_clipped(fcv)
+            if P is None:
+                continue
             uv = self._K[:2, :2] @ (P[:, :2] / P[:, 2:]).T + self._K[:2, 2:3]
             u0, v0 = np.floor(uv.min(axis=1)).astype(int)
             u1, v1 = np.ceil(uv.max(axis=1)).astype(int) + 1
@@ -514,6 +506,16 @@ def _convex_mask(x: np.ndarray, y: np.ndarray, w: int, h: int) -> np.ndarray:
     hi = np.floor(np.where(ok, xs, -np.inf).max(axis=0) + 1e-9)
     cols = np.arange(w, dtype=float)
     return ((cols[None, :] >= lo[:, None]) & (cols[None, :] <= hi[:, None])).view(np.uint8)
+
+
+def _near_clipped(fcv: np.ndarray) -> np.ndarray | None:
+    """A face's corners (OpenCV camera frame, m) clipped to z >= _NEAR_M; None when nothing is left."""
+    if np.all(fcv[:, 2] >= _NEAR_M):
+        return fcv
+    if np.all(fcv[:, 2] < _NEAR_M):
+        return None
+    P = np.asarray(_clip_polygon([tuple(x) for x in fcv], lambda *X: X[2] - _NEAR_M))
+    return P if len(P) >= 3 else None
 
 
 def _clip_polygon(poly, f) -> list[tuple[float, ...]]:

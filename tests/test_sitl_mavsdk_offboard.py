@@ -7,7 +7,6 @@ example from the hover, then land. Checked on the SITL's ground truth (converted
 
 import asyncio
 import math
-import socket
 import time
 
 import numpy as np
@@ -16,6 +15,7 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw, VelocityNedYaw
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from test_sitl_mavsdk import _first, _free_udp_port
 
 from sitl.mavlink_server import enu_to_ned
 from sitl.rotations import matrix_to_euler_zyx
@@ -23,21 +23,6 @@ from sitl.runner import RunnerOptions, start_in_thread
 
 POS_TOL_M = 0.2
 VEL_TOL_M_S = 0.1
-
-
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
-async def _first(gen, cond, timeout_s):
-    async with asyncio.timeout(timeout_s):
-        async for item in gen:
-            if cond(item):
-                return item
 
 
 def _heading_ned_deg(v) -> float:
