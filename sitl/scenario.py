@@ -148,14 +148,20 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
 # -- validation helpers: each raises _Bad(key path, message) ---------------------------------------
 
 
+MAX_ERROR_CHARS = 160  # an error quotes at most this much (path, rule and a short excerpt of the value)
+
+
 class _Bad(Exception):
-    """A bad key: ``path`` ending in "." is a prefix of a message that starts with the key."""
+    """A bad key: ``path`` ending in "." is a prefix of a message that starts with the key. The message is cut
+    at ``MAX_ERROR_CHARS``: a quoted value (a whole file read as a string, say) is only excerpted."""
 
     def __init__(self, path: str, msg: str) -> None:
         if not path or path.endswith("."):
             text = path + msg
         else:
             text = f"{path}{' ' if msg.startswith(('must', 'is ')) else ': '}{msg}"
+        if len(text) > MAX_ERROR_CHARS:
+            text = text[: MAX_ERROR_CHARS - 3] + "..."
         super().__init__(text)
 
 

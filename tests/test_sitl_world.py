@@ -264,3 +264,14 @@ def test_features_are_found_by_looking_to_the_side(name):
             side.append(max(_textured_share(sc, p, yaw + dy, pitch - up) for dy in (-0.5, 0.5) for up in (0.2, 0.4)))
     assert np.mean(centred) < 0.1
     assert np.mean(np.array(side) > 0.1) > 0.5
+
+
+def test_an_error_quotes_only_an_excerpt_of_a_bad_file(tmp_path):
+    """A file that is not a scenario (here a long text) is named with its key and rule, and quoted only in part."""
+    p = tmp_path / "passwd"
+    p.write_text("\n".join(f"user{i}:x:{i}:{i}:User {i}:/home/user{i}:/bin/sh" for i in range(200)))
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(p)
+    msg = str(err.value)
+    assert msg.startswith("scenario passwd: must be a mapping, got 'user0:x:0:0") and msg.endswith("...")
+    assert len(msg) <= 160 + len("scenario passwd: ") and "user199" not in msg

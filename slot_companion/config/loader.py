@@ -20,7 +20,12 @@ DEFAULT_CONFIG_PATH = Path(__file__).with_name("default.yaml")
 
 
 class ConfigError(ValueError):
-    """Invalid configuration; ``str(err)`` is a one-line operator message."""
+    """Invalid configuration; ``str(err)`` is a one-line operator message: line breaks (a YAML parser's
+    position lines) become spaces, other unprintable characters (in a key, say) are escaped."""
+
+    def __init__(self, message: str) -> None:
+        one_line = re.sub(r"\s*\n\s*", " ", str(message))
+        super().__init__("".join(c if c.isprintable() else repr(c)[1:-1] for c in one_line))
 
 
 class _Loader(yaml.SafeLoader):
