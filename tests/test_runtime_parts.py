@@ -147,3 +147,45 @@ def test_telemetry_sees_an_autopilot_reboot_and_forgets_the_old_state():
     other._header = SimpleNamespace(srcSystem=1, srcComponent=154)  # not the autopilot's component
     tel.on_message(other)
     assert tel.boot_ms == 3_000
+
+
+def test_the_streamer_sends_the_plan_stage_whose_time_has_come_and_nothing_stale():
+    from slot_companion.runtime.daemon import Counters
+    from slot_companion.runtime.streamer import SetpointStreamer
+    from slot_companion.runtime.supervisor import Setpoint
+
+    now = [100.0]
+    streamer = SetpointStreamer(CFG, SimpleNamespace(), None, Counters(), clock=lambda: now[0], t0=0.0)
+    n_g = CFG.gimbal.n_g
+
+    def sp(t, thrust):
+        return Setpoint(t, euler_to_quat(0.0, 0.0, 0.0), np.zeros(3), thrust, np.zeros(n_g), np.zeros(n_g), "sl_mpc")
+
+    assert streamer.offer(7, sp(100.0, 0.40), (sp(100.01, 0.41), sp(100.02, 0.42))) is None
+    thrust = {}
+    for dt in (0.0, 0.004, 0.006, 0.012, 0.016, 0.03, 0.039):
+        now[0] = 100.0 + dt
+        entry = streamer.current()
+        thrust[dt] = None if entry is None else round(entry[1].thrust, 3)
+    # each stage from half a period before its time; the last one at most 2 periods (0.02 s) after its time
+    assert thrust == {0.0: 0.4, 0.004: 0.4, 0.006: 0.41, 0.012: 0.41, 0.016: 0.42, 0.03: 0.42, 0.039: 0.42}
+    now[0] = 100.0 + 0.041
+    assert streamer.current() is None  # stale: no tracking setpoint
+    assert "thrust nan" in streamer.offer(8, sp(100.05, float("nan")))  # refused, the old plan stays
+    assert streamer.plan[0] == 7 and streamer.counters.rejected_setpoints == 1
+
+
+def test_a_fresh_plan_comes_with_its_next_two_stages():
+    from slot_companion.runtime.pipeline import CycleInputs, Pipeline
+
+    pipe = Pipeline(CFG, np.random.default_rng(0))
+    n_g = CFG.gimbal.n_g
+    dt = 1.0 / CFG.runtime.control_rate_hz
+    for k in range(5):
+        st = VehicleState(k * dt, np.array([0.0, 0.0, 1.5]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3),
+                          np.full(n_g, 0.3), np.zeros(n_g))  # fmt: skip
+        out = pipe.step(CycleInputs(k * dt, st))
+    assert out.setpoint.source == "sl_mpc" and len(out.ahead) == 2
+    assert [a.t_s for a in out.ahead] == pytest.approx([4 * dt + dt, 4 * dt + 2 * dt])
+    for a in out.ahead:
+        assert np.all(np.isfinite(a.q_wb)) and 0.0 <= a.thrust_norm <= 1.0 and a.source == "fallback_shifted"

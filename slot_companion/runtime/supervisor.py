@@ -156,9 +156,7 @@ class Supervisor:
             sp = self._shifted(t_s + dt)
             if sp is None or not self._finite(sp):
                 break
-            counts, self.counts = self.counts, SupervisorCounts()
-            out.append(self.sanitize(sp, yaw_rad, gimbal_rad))
-            self.counts = counts
+            out.append(self._bounded(sp)[0])
         return tuple(out)
 
     def hover(self, t_s: float, yaw_rad: float, gimbal_rad: np.ndarray, reason: str = "") -> Setpoint:
@@ -241,14 +239,20 @@ class Supervisor:
             self.counts.fallback_hover += 1
             self.counts.last_reason = f"non-finite or malformed setpoint from {sp.source}"
             return self._count(self._hover(sp.t_s if math.isfinite(float(sp.t_s)) else 0.0, yaw_rad, gimbal_rad))
+        out, tilt_clipped = self._bounded(sp)
+        self.counts.tilt_clipped += tilt_clipped
+        return self._count(out)
+
+    def _bounded(self, sp: Setpoint) -> tuple[Setpoint, bool]:
+        """A finite ``sp`` inside every bound (tilt, rates, thrust, gimbal), and whether its tilt was clipped."""
         q = np.asarray(sp.q_wb, float)
         q = q / np.linalg.norm(q)
         if q[0] < 0.0:
             q = -q
         R = quat_to_rot(q)
         tilt = float(np.arccos(np.clip(R[2, 2], -1.0, 1.0)))
-        if tilt > self.max_tilt_rad:
-            self.counts.tilt_clipped += 1
+        clipped = tilt > self.max_tilt_rad
+        if clipped:
             yaw = float(quat_to_euler(q)[2])
             z = R[:, 2]
             if np.hypot(z[0], z[1]) < 1e-9:  # upside down: no tilt direction left; level it
@@ -261,7 +265,7 @@ class Supervisor:
             np.clip(np.asarray(sp.gimbal_rates_rad_s, float), -self.gimbal_rate_max, self.gimbal_rate_max),
             sp.source if sp.source in SOURCES else "fallback_hover",
         )  # fmt: skip
-        return self._count(out)
+        return out, clipped
 
     def _count(self, sp: Setpoint) -> Setpoint:
         self.counts.by_source[sp.source] = self.counts.by_source.get(sp.source, 0) + 1
