@@ -7,6 +7,7 @@ The stream test runs against a scripted MAVLink peer; the mission tests fly the 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import socket
@@ -313,3 +314,28 @@ def test_autopilot_stamps_map_through_timesync_never_into_the_future():
     assert autopilot_time_to_local(synced, 109.0, 10.2, max_early_s=0.5) == 10.2  # implausibly old: arrival
     assert autopilot_time_to_local(synced, 109.5, 10.2, max_early_s=1.0) == pytest.approx(9.5)
     assert autopilot_time_to_local(SimpleNamespace(to_local_time=lambda t: None), 110.0, 10.2, 0.5) == 10.2
+
+
+@pytest.mark.asyncio
+async def test_a_perception_process_that_dies_is_started_again(tmp_path, monkeypatch):
+    """The perception process exits at once on a recording folder that is not there: the control side
+    keeps running, counts it, and starts a new one (which dies too)."""
+    from types import SimpleNamespace
+
+    from slot_companion.runtime import scheduler
+
+    monkeypatch.setattr(scheduler, "PERCEPTION_RESTART_S", 0.2)
+    cfg = load_config([])
+    link = SimpleNamespace(autopilot=SimpleNamespace(known=False))
+    d = CompanionDaemon(cfg, FakePipeline(cfg), link, camera_url=f"folder://{tmp_path / 'nothing'}")
+    task = asyncio.create_task(d.control.camera())
+    try:
+        for _ in range(200):
+            if d.counters.perception_restarts >= 2:
+                break
+            await asyncio.sleep(0.05)
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+    assert d.counters.perception_restarts >= 2 and d.counters.frames == 0

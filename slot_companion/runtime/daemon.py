@@ -56,6 +56,7 @@ class Counters:
     frames_skipped: int = 0  # frames replaced by a newer one before a cycle took them
     frame_stalls: int = 0
     frame_errors: int = 0
+    perception_restarts: int = 0  # perception processes that died and were started again
     control_slips: int = 0  # control ticks more than a period late (loop starved)
     vision_sent: int = 0  # ODOMETRY / VISION_POSITION_ESTIMATE messages (state_source: vision)
     vision_rejected: int = 0  # VO estimates not forwarded because they were not finite

@@ -39,6 +39,7 @@ from .telemetry import autopilot_time_to_local, predict_state
 
 log = logging.getLogger(__name__)
 
+PERCEPTION_RESTART_S = 1.0  # s before a perception process that died is started again
 VIEW_SLOT_MARGIN_S = 0.001  # s of slack kept beyond the view planner's budget before the next control tick
 
 
@@ -66,31 +67,34 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ camera
     async def camera(self) -> None:
-        """Run the perception process on ``camera_url`` and take its snapshots as they come (never blocking)."""
-        worker = PerceptionProcess(self.cfg, self.camera_url)
-        worker.start()
+        """Run the perception process on ``camera_url`` and take its snapshots as they come (never blocking);
+        a perception process that dies is started again after ``PERCEPTION_RESTART_S`` (counted)."""
         loop = asyncio.get_running_loop()
-        gone = asyncio.Event()
+        while True:
+            worker = PerceptionProcess(self.cfg, self.camera_url)
+            worker.start()
+            gone = asyncio.Event()
 
-        def readable() -> None:
+            def readable(worker=worker, gone=gone) -> None:
+                try:
+                    while worker.poll():
+                        self._on_perception(*worker.recv())
+                except (EOFError, OSError):
+                    loop.remove_reader(worker.fileno())
+                    gone.set()
+
+            self.perception_worker = worker
+            loop.add_reader(worker.fileno(), readable)
             try:
-                while worker.poll():
-                    self._on_perception(*worker.recv())
-            except (EOFError, OSError):
-                loop.remove_reader(worker.fileno())
-                gone.set()
-
-        self.perception_worker = worker
-        loop.add_reader(worker.fileno(), readable)
-        try:
-            await gone.wait()
-            log.error("the perception process ended (exit code %s): no more frames", worker.proc.exitcode)
-            self.counters.frame_errors += 1
-        finally:
-            with contextlib.suppress(ValueError, OSError):
-                loop.remove_reader(worker.fileno())
-            self.perception_worker = None
-            await loop.run_in_executor(None, worker.close)
+                await gone.wait()
+                log.error("the perception process ended (exit code %s); starting it again", worker.proc.exitcode)
+                self.counters.perception_restarts += 1
+            finally:
+                with contextlib.suppress(ValueError, OSError):
+                    loop.remove_reader(worker.fileno())
+                self.perception_worker = None
+                await loop.run_in_executor(None, worker.close)
+            await asyncio.sleep(PERCEPTION_RESTART_S)
 
     def _on_perception(self, kind: str, payload) -> None:
         """A message of the perception process, in the event loop: a snapshot (frame clock -> ours) or a
