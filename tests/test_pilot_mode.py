@@ -17,6 +17,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -155,3 +156,66 @@ def test_the_pilot_hands_over_takes_back_and_the_service_stops(tmp_path):
     print(f"pilot mode: {n_track} attitude and {n_hold} hold setpoints in {t_pos - t_off1:.1f} s; first hold "
           f"{(holds[0][0] - t_pos) * 1e3:.1f} ms after the POSCTL heartbeat; object in image "
           f"{100 * np.mean(seen):.1f} % of the first handover; modes {modes}")
+
+
+@pytest.mark.slow
+def test_a_vehicle_already_in_offboard_at_start_is_not_taken(tmp_path):
+    """Someone else flies the vehicle in OFFBOARD when the service starts: the companion streams holds only, and
+    tracks only after the pilot selects OFFBOARD again."""
+    import threading
+
+    from sitl.runner import RunnerOptions, start_in_thread
+
+    cport, gport = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    runner, thread, stop = start_in_thread(RunnerOptions(
+        scenario=None, endpoints=(f"udpout:127.0.0.1:{cport}", f"udpout:127.0.0.1:{gport}"), camera=False))  # fmt: skip
+    pilot = Pilot(gport)
+    other_stop = threading.Event()
+
+    def other_offboard_controller():  # another offboard source (a ground station's) holding a position
+        while not other_stop.is_set():
+            pilot.conn.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 2552, 0.0, 0.0,
+                                                              -1.5, 0, 0, 0, 0, 0, 0, 0.0, 0.0)  # fmt: skip
+            time.sleep(0.05)
+
+    comp = None
+    feeder = threading.Thread(target=other_offboard_controller, daemon=True)
+    try:
+        pilot.arm_and_take_off(1.5)
+        feeder.start()
+        pilot.set_mode("OFFBOARD")
+        comp = subprocess.Popen(
+            [sys.executable, "-m", "slot_companion", "run", "--start-mode", "pilot", "--url",
+             f"udpin:127.0.0.1:{cport}", "--camera", "none", "--log-dir", str(tmp_path), "--set",
+             f"runtime.state_dir={tmp_path}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+        pilot.pump(8.0)  # the companion starts, connects and sees OFFBOARD that it was not given
+        other_stop.set()
+        feeder.join()
+        pilot.set_mode("POSCTL")
+        pilot.pump(2.0)
+        pilot.set_mode("OFFBOARD")  # now the pilot hands it over
+        pilot.pump(3.0)
+        comp.send_signal(signal.SIGTERM)
+        out, _ = comp.communicate(timeout=30)
+        pilot.land()
+    finally:
+        other_stop.set()
+        if comp is not None and comp.poll() is None:
+            comp.kill()
+            comp.communicate()
+        pilot.close()
+        stop.set()
+        thread.join(5.0)
+        runner.close()
+    assert comp.returncode == 0, out
+    recs = _tlog(sorted(tmp_path.glob("flight-*.tlog"))[0])
+    hbs = [(t, _mode(m)) for t, d, m in recs if d == "in" and m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
+    t_pos = next(t for t, mode in hbs if mode == "POSCTL")
+    t_handover = next(t for t, mode in hbs if mode == "OFFBOARD" and t > t_pos)
+    att = [t for t, d, m in recs if d == "out" and m.get_type() == "SET_ATTITUDE_TARGET"]
+    holds = [t for t, d, m in recs if d == "out" and m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert holds and min(holds) < t_pos  # it streamed holds in the other controller's OFFBOARD ...
+    assert not [t for t in att if t < t_handover], "tracked in an OFFBOARD it was not given"  # ... never tracking
+    assert len([t for t in att if t > t_handover]) > 100  # it tracks once the pilot selects OFFBOARD
+    events = [json.loads(line) for line in sorted(tmp_path.glob("flight-*.jsonl"))[0].read_text().splitlines()]
+    assert any(r.get("event") == "offboard_at_start" for r in events)

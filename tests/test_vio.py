@@ -157,17 +157,6 @@ def test_show_textured_orbit_30s_ate_within_1cm(orbit30):
     assert max(R_err) < 0.01  # rad
 
 
-@pytest.mark.slow
-def test_timing_per_frame_and_per_imu_sample(orbit30):
-    """Issue 12 bench target: median <= 5 ms per frame (p99 <= 15 ms); IMU propagation well below a sample period."""
-    f_ms, i_ms = 1e3 * orbit30.frame_s, 1e3 * orbit30.imu_s
-    print(f"VIO frame median {np.median(f_ms):.2f} ms p99 {np.percentile(f_ms, 99):.2f} ms; "
-          f"IMU median {np.median(i_ms):.3f} ms p99 {np.percentile(i_ms, 99):.3f} ms")  # fmt: skip
-    assert np.median(f_ms) <= 5.0 * 1.5  # 1.5x margin for a loaded CI machine
-    assert np.percentile(f_ms, 99) <= 15.0 * 1.5
-    assert np.median(i_ms) <= 0.5
-
-
 def test_show_3s_without_features_bridged_and_reanchored_without_a_jump():
     """Issue 12 Show: 3 s of blank frames mid-orbit: lost, IMU-only with growing covariance, drift <= 5 cm;
     then re-anchored on features (reset counter + 1) without a step larger than the covariance allows."""

@@ -185,7 +185,11 @@ class PilotSequencer(_Sequencer):
     async def run(self):
         d = self.d
         await self.connect()
-        wait_for_new_handover = False  # after a failsafe or a refusal in OFFBOARD: only a fresh selection tracks
+        # after a failsafe or a refusal in OFFBOARD, or when the vehicle is already in OFFBOARD as this process
+        # starts (someone else's stream, or ours before a restart): only a fresh selection by the pilot tracks
+        wait_for_new_handover = d.link.autopilot.mode == "OFFBOARD"
+        if wait_for_new_handover:
+            d.mark("offboard_at_start", note="not ours: tracking waits for the pilot to select OFFBOARD again")
         handovers = 0
         while True:
             d.check_stop()
