@@ -175,7 +175,7 @@ def test_the_streamer_sends_the_plan_stage_whose_time_has_come_and_nothing_stale
     assert streamer.plan[0] == 7 and streamer.counters.rejected_setpoints == 1
 
 
-def test_a_fresh_plan_comes_with_its_next_two_stages():
+def test_a_fresh_plan_comes_with_its_next_stages():
     from slot_companion.runtime.pipeline import CycleInputs, Pipeline
 
     pipe = Pipeline(CFG, np.random.default_rng(0))
@@ -185,7 +185,9 @@ def test_a_fresh_plan_comes_with_its_next_two_stages():
         st = VehicleState(k * dt, np.array([0.0, 0.0, 1.5]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3),
                           np.full(n_g, 0.3), np.zeros(n_g))  # fmt: skip
         out = pipe.step(CycleInputs(k * dt, st))
-    assert out.setpoint.source == "sl_mpc" and len(out.ahead) == 2
-    assert [a.t_s for a in out.ahead] == pytest.approx([4 * dt + dt, 4 * dt + 2 * dt])
+    from slot_companion.runtime.pipeline import AHEAD_STAGES
+
+    assert out.setpoint.source == "sl_mpc" and len(out.ahead) == AHEAD_STAGES == 5
+    assert [a.t_s for a in out.ahead] == pytest.approx([4 * dt + k * dt for k in range(1, 6)])
     for a in out.ahead:
         assert np.all(np.isfinite(a.q_wb)) and 0.0 <= a.thrust_norm <= 1.0 and a.source == "fallback_shifted"

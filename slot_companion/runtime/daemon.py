@@ -262,8 +262,11 @@ class CompanionDaemon:
             while True:
                 msg = await sub.queue.get()
                 self.telemetry.on_message(msg)
-                if msg.get_type() == "LOCAL_POSITION_NED" and self.telemetry.pos is not None:
+                kind = msg.get_type()
+                if kind == "LOCAL_POSITION_NED" and self.telemetry.pos is not None:
                     self._update_hover()
+                elif kind == "HEARTBEAT" and self.streamer.state == "track" and self.link.autopilot.mode != "OFFBOARD":
+                    self.streamer.send_once()  # the mode left OFFBOARD: a hold now, not at the next send
         finally:
             sub.close()
 

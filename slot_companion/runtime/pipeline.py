@@ -71,6 +71,9 @@ SEARCH_SWEEP_RAD_S = 0.4
 LOST_LOOK_S = 3.0
 #: m, height of the object's reference point assumed while searching (the SITL robot's centre)
 SEARCH_TARGET_Z_M = 0.1
+#: control periods of a fresh plan's next stages sent with it: the stream stays on the plan (time-shifted)
+#: through up to this many late cycles before it falls back to holds
+AHEAD_STAGES = 5
 
 
 @dataclass(frozen=True)
@@ -100,8 +103,8 @@ class CycleInputs:
 
 @dataclass(frozen=True)
 class CycleOutputs:
-    """The setpoint for ``t_s``, the pipeline's status, and ``ahead``: the same plan's setpoints one and two
-    control periods later (time-shifted; empty when the setpoint is a fallback)."""
+    """The setpoint for ``t_s``, the pipeline's status, and ``ahead``: the same plan's setpoints 1 ..
+    ``AHEAD_STAGES`` control periods later (time-shifted; empty when the setpoint is a fallback)."""
 
     setpoint: Setpoint | None
     status: dict
@@ -280,9 +283,10 @@ class Pipeline:
         status["low_level_plan"] = _plan_status(res)
         status["setpoint_clipped"] = bool(res.extras.get("setpoint_clipped", False)) if res.usable else None
         ahead = ()
-        if sp.source == self.low_level_name:  # a fresh plan: its next stages, for a late next cycle
+        if sp.source == self.low_level_name:  # a fresh plan: its next stages, for late next cycles
             period = 1.0 / self.cfg.runtime.control_rate_hz
-            ahead = self.supervisor.ahead(t, (period, 2 * period), yaw, st.gimbal_angles_rad)
+            offsets = [k * period for k in range(1, AHEAD_STAGES + 1)]
+            ahead = self.supervisor.ahead(t, offsets, yaw, st.gimbal_angles_rad)
         return CycleOutputs(sp, self._status(status), ahead)
 
     # ------------------------------------------------------------------ stages

@@ -10,8 +10,9 @@ States:
   cycle's setpoint, or the same plan's next stages once their time has come (a late cycle); a stage stays
   on the wire (re-sent) at most ``RESEND_PERIODS`` control periods. Beyond that the autopilot gets holds at
   the current pose until a fresh output comes (``stale_holds``; the failsafe's stall rule acts if it
-  lasts). Sent only while the autopilot's last heartbeat says OFFBOARD: the first send after a mode change
-  away from OFFBOARD is a hold at the current pose, and the streamer stays in ``hold`` (``preemptions``).
+  lasts). Sent only while the autopilot's last heartbeat says OFFBOARD: on the heartbeat that shows a mode
+  other than OFFBOARD (the daemon calls :meth:`send_once` at once), and at every send, a hold at the current
+  pose goes out instead, and the streamer stays in ``hold`` (``preemptions``).
 
 The thrust of a tracking setpoint is re-mapped through the online hover-thrust estimate before it is
 encoded. A setpoint that ``mavlink.convert`` refuses (non-finite, out of bounds) is never sent; the

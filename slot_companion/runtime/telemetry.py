@@ -26,8 +26,8 @@ from ..geometry import quat_from_axis_angle, quat_mul, quat_normalize, quat_to_r
 from ..mavlink import convert
 from .pipeline import VehicleState
 
-TELEMETRY = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "GIMBAL_DEVICE_ATTITUDE_STATUS", "GIMBAL_MANAGER_STATUS",
-             "EXTENDED_SYS_STATE", "HOME_POSITION", "STATUSTEXT")  # fmt: skip
+TELEMETRY = ("HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "GIMBAL_DEVICE_ATTITUDE_STATUS",
+             "GIMBAL_MANAGER_STATUS", "EXTENDED_SYS_STATE", "HOME_POSITION", "STATUSTEXT")  # fmt: skip
 REBOOT_STEP_S = 1.0  # s, time_boot_ms going back by more than this is a reboot
 MAX_PREDICT_S = 0.1  # s, a state is never predicted further than this (an older one is stale anyway)
 
