@@ -228,7 +228,8 @@ def test_garbage_and_foreign_packets_from_another_socket_do_not_redirect_the_str
         assert stranger.datagrams == 0 and s_during == s_after == 0
         assert ep.remote == ("127.0.0.1", peer.port) and s["remote_switches"] == 0
         assert not runner.vehicle.armed  # the foreign system's ARM was never obeyed
-        assert s["foreign_datagrams"] >= 2900 and s["own_or_zero_id"] > 0 and s["handler_errors"] == 0
+        # loopback UDP drops some of a 3000-datagram burst on a busy machine (measured 2816-2900 counted)
+        assert s["foreign_datagrams"] >= 2700 and s["own_or_zero_id"] > 0 and s["handler_errors"] == 0
 
         # a silent peer's link may be taken by a newcomer with valid MAVLink, and falls back home after it
         ep.peer_timeout_s = 0.5
