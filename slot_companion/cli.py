@@ -71,16 +71,27 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _eval_args(parser: argparse.ArgumentParser) -> None:
-    from .evaluation.lockstep import add_eval_args
+    from .evaluation.eval_cli import add_eval_args
 
-    _add_config_args(parser)
-    add_eval_args(parser)
+    add_eval_args(parser, _add_config_args)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from .evaluation.lockstep import cmd_eval as run_eval
+    from .evaluation.eval_cli import cmd_eval as run_eval
 
-    return run_eval(args, config_from_args(args))
+    return run_eval(args, "slot-companion " + " ".join(sys.argv[1:]))
+
+
+def _plot_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("log", metavar="LOG", help="a flight log (JSON Lines) of `run` or `fly`")
+    parser.add_argument("--ground-truth", metavar="FILE", help="the SITL's ground-truth log of the same flight")
+    parser.add_argument("--out", metavar="DIR", help="where the PNG goes [the log's directory]")
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from .evaluation.plots import plot_flight_command
+
+    return plot_flight_command(args.log, args.ground_truth, args.out)
 
 
 def _run_args(parser: argparse.ArgumentParser) -> None:
@@ -145,9 +156,14 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
         cmd_fly,
     ),
     "eval": (
-        "fly a scenario in the in-process SITL in lockstep (simulated clock) and score it",
+        "lockstep experiments (simulated clock): run one cell, table1, table2, sweep, calibrate",
         _eval_args,
         cmd_eval,
+    ),
+    "plot": (
+        "draw a flown mission from its flight log: trajectories, tr(P), distance band, object in view, cycle times",
+        _plot_args,
+        cmd_plot,
     ),
 }
 

@@ -101,14 +101,20 @@ def test_short_runs_are_deterministic_and_the_log_is_json_lines(tmp_path):
     assert first["obj_est"] == [None, None, None]
 
 
-def test_cli_eval_json_and_bad_input():
-    cmd = [sys.executable, "-m", "slot_companion", "eval", "--scenario", "station", "--duration", "0.5", "--json"]
+def test_cli_eval_run_json_and_bad_input():
+    cmd = [sys.executable, "-m", "slot_companion", "eval", "run", "--scenario", "station", "--duration", "0.5",
+           "--json"]  # fmt: skip
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
-    out = json.loads(p.stdout)
-    assert out["exit_status"] == "completed" and out["scenario"] == "station"
-    p = subprocess.run(cmd[:5] + ["no_such_scenario"], capture_output=True, text=True, timeout=60)
+    (row,) = json.loads(p.stdout)["rows"]
+    assert row["exit_status"] == "completed" and row["scenario"] == "station"
+    assert {"high", "low", "seeds", "mean_trace_P", "mean_distance_m", "nees", "ate_m", "rpe_m", "failed"} <= set(row)
+    p = subprocess.run(cmd[:6] + ["no_such_scenario"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "unknown scenario" in p.stderr and "Traceback" not in p.stderr
+    p = subprocess.run(cmd[:6] + ["/etc/passwd"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and len(p.stderr.splitlines()) == 1 and len(p.stderr) < 300, p.stderr  # a short excerpt
+    p = subprocess.run(cmd[:4], capture_output=True, text=True, timeout=60)  # eval with no subcommand
+    assert p.returncode == 2 and "subcommand" in p.stderr
 
 
 def test_object_lost_with_land_action_ends_the_run_landing():

@@ -1,9 +1,17 @@
 """Typed, validated parameters loaded from YAML: the one place for defaults (``default.yaml``)."""
 
-from .loader import DEFAULT_CONFIG_PATH, ConfigError, deep_merge, load_config, parse_yaml, read_yaml_mapping
+from .loader import (
+    DEFAULT_CONFIG_PATH,
+    SITL_SENSOR_PATH,
+    ConfigError,
+    deep_merge,
+    load_config,
+    parse_yaml,
+    read_yaml_mapping,
+)
 from .schema import Config
 
 __all__ = [
-    "DEFAULT_CONFIG_PATH", "Config", "ConfigError", "deep_merge", "load_config", "parse_yaml",
+    "DEFAULT_CONFIG_PATH", "SITL_SENSOR_PATH", "Config", "ConfigError", "deep_merge", "load_config", "parse_yaml",
     "read_yaml_mapping",
 ]

@@ -17,6 +17,8 @@ from pydantic import ValidationError
 from .schema import Config
 
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("default.yaml")
+#: the calibrated sensor model of the bundled SITL camera (``eval calibrate``), applied by every SITL flight
+SITL_SENSOR_PATH = Path(__file__).with_name("sitl_sensor.yaml")
 
 
 class ConfigError(ValueError):

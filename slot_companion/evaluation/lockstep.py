@@ -5,14 +5,17 @@
 - ``sitl.vehicle.SimVehicle`` (rigid body + rotors at the airframe's physics rate, PX4-like
   autopilot and gimbal) starts armed and hovering (``in_air=True``) at the scenario's start
   position and heading, at ``runtime.flight_altitude_m``, gimbal at 0;
-- every 1 / ``camera.rate_hz`` a frame rendered by ``sitl.camera`` from the TRUE camera pose (RGB +
-  depth + intrinsics, no pose: the pipeline never sees ground truth) goes to the perception stage
-  (:meth:`Pipeline.perceive`, as the daemon's perception worker does); its snapshot reaches the control
-  cycle ``runtime.perception_latency_s`` later on the simulated clock (the worker's latency, modelled:
-  same seed, same result, whatever the wall clock);
+- every 1 / ``camera.rate_hz`` a frame is captured by ``sitl.camera`` from the TRUE camera pose (RGB +
+  depth + intrinsics, no pose: the pipeline never sees ground truth) with the scenario's camera
+  errors (depth error, blur, pixel noise); it is delivered after the camera's latency (the
+  scenario's ``camera_errors.latency``) and goes to the perception stage (:meth:`Pipeline.perceive`,
+  as the daemon's perception worker does) with the autopilot's state at its capture time; the
+  snapshot reaches the control cycle ``runtime.perception_latency_s`` after delivery (the worker's
+  latency, modelled: same seed, same result, whatever the wall clock);
 - every control period (1 / ``runtime.control_rate_hz``) the vehicle state (the autopilot's
-  estimate; here its true state, as PX4's EKF would give it) and the snapshots that have arrived go
-  to :class:`Pipeline.step`;
+  estimate: the true position and velocity, as PX4's EKF with mocap gives them, and the attitude
+  with the scenario's ``camera_errors.attitude`` error) and the snapshots that have arrived go to
+  :class:`Pipeline.step`;
 - the setpoint goes to the autopilot as PX4 takes it: the first one, then OFFBOARD (PX4 refuses
   OFFBOARD without a setpoint stream), attitude + thrust (``runtime.setpoint_type: attitude``) or
   body rates + thrust (``body_rate``), gimbal angle targets;
@@ -32,6 +35,7 @@ import enum
 import json
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -75,8 +79,28 @@ class LockstepResult:
 
 
 def _vehicle_state(veh) -> VehicleState:
-    return VehicleState(veh.t_s, veh.pos_w_m, veh.vel_w_m_s, veh.q_wb, veh.omega_b_rad_s, veh.gimbal_angles_rad,
-                        veh.gimbal_rates_rad_s)  # fmt: skip
+    """What the autopilot reports: its attitude estimate (with the scenario's attitude error), true p and v."""
+    return VehicleState(veh.t_s, veh.pos_w_m, veh.vel_w_m_s, veh.q_wb_est, veh.omega_b_rad_s,
+                        veh.gimbal_angles_rad, veh.gimbal_rates_rad_s)  # fmt: skip
+
+
+def _state_at(history, t_s: float) -> VehicleState:
+    """The newest recorded state at or before ``t_s`` (s): the autopilot's state at a frame's capture."""
+    for st in reversed(history):
+        if st.t_s <= t_s + 1e-9:
+            return st
+    return history[0]
+
+
+def _nees(filt, p_true_w_m: np.ndarray) -> float:
+    """NEES e^T P^-1 e of the object filter's position against the truth (NaN before it started)."""
+    if not filt.initialized:
+        return np.nan
+    e = filt.position_w_m - p_true_w_m
+    try:
+        return float(e @ np.linalg.solve(filt.cov_w_m2, e))
+    except np.linalg.LinAlgError:
+        return np.nan
 
 
 def _vec3(v) -> list[float]:
@@ -103,12 +127,15 @@ def run_lockstep(
     seed: int = 0,
     log_path: str | Path | None = None,
     max_wall_s: float | None = None,
+    on_frame=None,
 ) -> LockstepResult:
     """Fly ``scenario`` (a name, a path, or a ``sitl.scenario.Scenario``) for ``duration_s`` simulated
     seconds (default: the scenario's) with the pipeline built from ``config``; seeded by ``seed``.
 
     ``log_path``: JSON Lines, a header then one line per control cycle (truth, estimates, setpoint,
-    mode, planner statuses). Raises ``sitl.scenario.ScenarioError`` for a bad scenario.
+    mode, planner statuses). ``on_frame(t_s, rgb, snapshot, (p_w_m, R_w_c))``: called with each delivered
+    frame, its perception snapshot (or None) and the true camera pose at its capture (videos, snapshots).
+    Raises ``sitl.scenario.ScenarioError`` for a bad scenario.
     """
     from sitl.scenario import Scenario, load_scenario  # evaluation only: the companion core never imports sitl
     from sitl.vehicle import SimVehicle
@@ -124,7 +151,8 @@ def run_lockstep(
     x0, y0, _ = sc.vehicle_position_w_m
     start = (float(x0), float(y0), float(rt.flight_altitude_m))
     veh = SimVehicle(rng=np.random.default_rng([seed, 1]), start_pos_w_m=start, start_yaw_rad=sc.vehicle_yaw_rad,
-                     in_air=True, gimbal_angles_rad=np.zeros(config.gimbal.n_g))  # fmt: skip
+                     in_air=True, gimbal_angles_rad=np.zeros(config.gimbal.n_g),
+                     attitude_error=sc.attitude_error(np.random.default_rng([sc.seed, seed, 2])))  # fmt: skip
     cam = sc.make_camera(np.random.default_rng([sc.seed, seed]))
     cs = sc.camera
     intr = Intrinsics(cs.fx_px, cs.fy_px, cs.cx_px, cs.cy_px, cs.width_px, cs.height_px)
@@ -138,8 +166,10 @@ def run_lockstep(
     cols = {k: [] for k in ("t", "p", "q", "p_cam", "obj", "in_image", "obj_est", "obj_pred", "tr_p", "dist", "mode",
                             "source", "thrust", "ot_status", "ot_ms", "ll_status", "ll_ms", "cycle_ms", "frame", "vo_p",
                             "vo_lost", "p_cam_vo", "render_ms", "perceive_ms", "view_ms", "planned",
-                            "view_feasible")}  # fmt: skip
-    pending: list = []  # (t available, snapshot, true camera position at its frame) in frame order
+                            "view_feasible", "R_cam_vo", "vo_R", "vo_reset", "nees")}  # fmt: skip
+    pending: list = []  # (t available, snapshot, true camera (p, R) at its capture) in frame order
+    captured: dict = {}  # capture time -> true camera (p_w_m, R_w_c), until the frame is delivered
+    history: deque = deque(maxlen=int(2.0 / dt))  # the autopilot's states of the last 2 s
     log = open(log_path, "w") if log_path is not None else None  # noqa: SIM115 - closed in finally
     exit_status, message = ExitStatus.COMPLETED, f"flew {duration:.1f} s"
     offboard = False
@@ -157,15 +187,23 @@ def run_lockstep(
             t = k * dt
             render_ms = perceive_ms = None
             state = _vehicle_state(veh)
+            history.append(state)
             if t >= next_frame_t - 1e-9:
                 r0 = time.perf_counter()
-                rgb, depth = cam.render(veh.cam_pos_w_m, veh.R_w_c, t)
+                cam.capture(veh.cam_pos_w_m, veh.R_w_c, t, veh.omega_c_rad_s)
                 render_ms = (time.perf_counter() - r0) * 1e3
-                snap = pipe.perceive(Frame(t, intr, rgb, depth), state)
-                perceive_ms = (time.perf_counter() - r0) * 1e3 - render_ms
-                if snap is not None:
-                    pending.append((t + rt.perception_latency_s, snap, veh.cam_pos_w_m.copy()))
+                captured[t] = (veh.cam_pos_w_m.copy(), veh.R_w_c.copy())
                 next_frame_t += frame_dt
+            for df in cam.delivered(t + 1e-9):
+                p0 = time.perf_counter()
+                snap = pipe.perceive(Frame(df.t_capture_s, intr, df.rgb, df.depth_mm),
+                                     _state_at(history, df.t_capture_s))  # fmt: skip
+                perceive_ms = (perceive_ms or 0.0) + (time.perf_counter() - p0) * 1e3
+                truth = captured.pop(df.t_capture_s)
+                if snap is not None:
+                    pending.append((df.t_delivery_s + rt.perception_latency_s, snap, truth))
+                if on_frame is not None:
+                    on_frame(t, df.rgb, snap, truth)
             arrived = [e for e in pending if e[0] <= t + 1e-9]
             pending = pending[len(arrived):]
             c0 = time.perf_counter()
@@ -208,7 +246,11 @@ def run_lockstep(
                 "ll_ms": ll.get("solve_ms"), "cycle_ms": cycle_ms, "frame": fr is not None,
                 "vo_p": vo.get("p_w_m") if fr is not None and vo else None,
                 "vo_lost": bool(vo.get("lost")) if fr is not None and vo else None,
-                "p_cam_vo": arrived[-1][2] if arrived else None, "render_ms": render_ms, "perceive_ms": perceive_ms,
+                "p_cam_vo": arrived[-1][2][0] if arrived else None,
+                "R_cam_vo": arrived[-1][2][1] if arrived else None,
+                "vo_R": arrived[-1][1].vo.R_w_c if arrived and arrived[-1][1].vo is not None else None,
+                "vo_reset": vo.get("reset_counter") if fr is not None and vo else None,
+                "nees": _nees(pipe.filter, p_obj), "render_ms": render_ms, "perceive_ms": perceive_ms,
                 "view_ms": view_ms,
                 "planned": bool(stt.get("view_planned")),
                 "view_feasible": (stt.get("view_planner") or {}).get("feasible") if stt.get("view_planned") else None,
@@ -250,6 +292,7 @@ def run_lockstep(
     wall_s = time.perf_counter() - wall0
     series = {k: np.asarray(v, dtype=object if k in ("mode", "source", "ot_status", "ll_status", "vo_p", "vo_lost",
                                                      "p_cam_vo", "view_feasible", "ot_ms", "ll_ms", "render_ms",
+                                                     "R_cam_vo", "vo_R", "vo_reset",
                                                      "perceive_ms", "view_ms") else float)
               for k, v in cols.items()}  # fmt: skip
     metrics = _metrics(series, config, last_status, sc.name, duration, wall_s, build_s,
@@ -266,7 +309,7 @@ def _log_row(row: dict, sp, status: dict) -> dict:
             return _r(v, 5)
         return v
 
-    out = {k: j(v) for k, v in row.items() if k not in ("vo_p",)}
+    out = {k: j(v) for k, v in row.items() if k not in ("vo_p", "R_cam_vo", "vo_R")}
     out["vo_p"] = row["vo_p"]
     out["setpoint"] = None if sp is None else sp.as_dict()
     out["status"] = status
@@ -298,6 +341,10 @@ def _metrics(s: dict, config: Config, last_status: dict, name: str, duration: fl
                            "near_band_share_after_settle": _r(np.mean((ds >= band[0] - BAND_TOL_M)
                                                                       & (ds <= band[1] + BAND_TOL_M)), 3),
                            "band_m": list(band), "settle_s": SETTLE_S}  # fmt: skip
+        nees = s["nees"][after & seen]
+        nees = nees[np.isfinite(nees)]
+        m["object_nees"] = {"mean": _r(np.mean(nees), 3), "median": _r(np.median(nees), 3), "dof": 3,
+                            "ideal": 3.0} if len(nees) else None  # fmt: skip
         err = np.linalg.norm(s["obj_est"][after & seen] - s["obj"][after & seen], axis=1)
         m["object_error_m"] = {"mean": _r(np.mean(err), 4), "max": _r(np.max(err), 4), "final": _r(err[-1], 4)}
         ok = after & np.all(np.isfinite(s["obj_pred"]), axis=1)
@@ -306,8 +353,9 @@ def _metrics(s: dict, config: Config, last_status: dict, name: str, duration: fl
                                          "final": _r(err[-1], 4)} if ok.any() else None  # fmt: skip
     else:
         m["tr_p_m2"] = m["distance_m"] = m["object_error_m"] = m["object_error_predictor_m"] = None
+        m["object_nees"] = None
     m["object_in_image_share"] = _r(np.mean(s["in_image"]), 3) if n else None  # from ground truth
-    m["vo"] = _vo_metrics(s)
+    m["vo"] = _vo_metrics(s, 1.0 / config.camera.rate_hz)
     m["solvers"] = {}
     for key, ms_key in (("ot_status", "ot_ms"), ("ll_status", "ll_ms")):
         st = [x for x in s[key] if x]
@@ -332,7 +380,9 @@ def _metrics(s: dict, config: Config, last_status: dict, name: str, duration: fl
     return m
 
 
-def _vo_metrics(s: dict) -> dict | None:
+def _vo_metrics(s: dict, frame_dt_s: float) -> dict | None:
+    """VO scored against the true camera at each estimate's frame: ATE (SE(3)-aligned), RPE over 1 s,
+    lost share and total lost time (frames lost x the frame period, s), resets (re-anchors)."""
     idx = [i for i, p in enumerate(s["vo_p"]) if p is not None and all(v is not None for v in p)]
     if len(idx) < 3:
         return None
@@ -340,10 +390,16 @@ def _vo_metrics(s: dict) -> dict | None:
     gt = np.array([s["p_cam_vo"][i] for i in idx], float)  # the true camera at each estimate's frame
     tt = s["t"][idx]
     lost = np.array([bool(s["vo_lost"][i]) for i in idx])
-    out = {"frames": len(idx), "lost_share": _r(lost.mean(), 3), "ate_m": _r(ate_rmse(est, gt), 4),
+    resets = [int(s["vo_reset"][i]) for i in idx if s["vo_reset"][i] is not None]
+    out = {"frames": len(idx), "lost_share": _r(lost.mean(), 3), "lost_s": _r(lost.sum() * frame_dt_s, 2),
+           "resets": (max(resets) - min(resets)) if resets else 0, "ate_m": _r(ate_rmse(est, gt), 4),
            "final_error_m": _r(np.linalg.norm(est[-1] - gt[-1]), 4)}  # fmt: skip
-    try:
-        out["rpe_1s_m"] = _r(rpe_rmse(tt, est, gt, 1.0), 4)
+    rots = [(s["vo_R"][i], s["R_cam_vo"][i]) for i in idx]
+    have_R = all(a is not None and b is not None for a, b in rots)
+    eR = np.array([a for a, _ in rots], float) if have_R else None
+    gR = np.array([b for _, b in rots], float) if have_R else None
+    try:  # TUM RPE: the relative motion in the frame at the start of each 1 s interval
+        out["rpe_1s_m"] = _r(rpe_rmse(tt, est, gt, 1.0, eR, gR), 4)
     except ValueError:
         out["rpe_1s_m"] = None
     return out
@@ -389,41 +445,6 @@ def summary_text(result: LockstepResult) -> str:
                  f"{g(tm, 'cycle', 'median_ms')} ms (with frame {g(tm, 'cycle_with_frame', 'median_ms')}, without "
                  f"{g(tm, 'cycle_without_frame', 'median_ms')}), render {g(tm, 'render', 'median_ms')} ms")  # fmt: skip
     return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------- CLI: slot-companion eval
-def add_eval_args(parser) -> None:
-    """Arguments of ``slot-companion eval`` (``--config`` / ``--set`` are added by the CLI)."""
-    parser.add_argument("--scenario", required=True, help="bundled scenario name (e.g. ellipse) or a scenario file")
-    parser.add_argument("--duration", type=float, default=None, metavar="S",
-                        help="simulated seconds (default: the scenario's)")  # fmt: skip
-    parser.add_argument("--seed", type=int, default=0, help="seed of the vehicle, camera and planner randomness")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--log", metavar="FILE", help="write the time series as JSON Lines")
-    parser.add_argument("--max-wall", type=float, default=None, metavar="S",
-                        help="end the run as 'timeout' after this many wall-clock seconds")  # fmt: skip
-
-
-def cmd_eval(args, config: Config) -> int:
-    """Run one lockstep evaluation; 0 when the run completed, 1 otherwise, 2 for bad input."""
-    import sys
-
-    from sitl.scenario import ScenarioError
-
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        print(f"error: --duration must be a positive number of seconds, got {args.duration}", file=sys.stderr)
-        return 2
-    try:
-        result = run_lockstep(config, args.scenario, args.duration, seed=args.seed, log_path=args.log,
-                              max_wall_s=args.max_wall)  # fmt: skip
-    except ScenarioError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"error: cannot write the log: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(result.as_dict()) if args.json else summary_text(result))
-    return 0 if result.exit_status is ExitStatus.COMPLETED else 1
 
 
 def bench(config: Config, rng: np.random.Generator) -> dict:

@@ -169,8 +169,10 @@ class OtMpc:
         # RK4 over one shooting interval, p_T linear between p_T,k* and p_T,k+1*
         pa, pb = ca.SX.sym("pa", 3), ca.SX.sym("pb", 3)
         # RK4 of S' = -S Q S + f M is stable for 2 q |S| h < 2.8; at the steady state of the nearest
-        # distance |S| ~ sqrt(f M_lateral / q): use at least enough substeps for 2 q |S| h <= 1.
-        s_ss = np.sqrt(rate_hz / (c.d_min_m * e_beta * q))
+        # distance |S| ~ sqrt(f |M| / q), |M| the larger of the range information 1 / (d^2 e_rho) and the
+        # lateral 1 / (d e_beta): use at least enough substeps for 2 q |S| h <= 1.
+        m_max = max(1.0 / (c.d_min_m**2 * e_rho), 1.0 / (c.d_min_m * e_beta))
+        s_ss = np.sqrt(rate_hz * m_max / q)
         m = max(c.integrator_substeps, int(np.ceil(2.0 * q * s_ss * dt)))
         self.substeps = m
         h = dt / m

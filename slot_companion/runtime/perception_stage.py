@@ -102,6 +102,7 @@ class PerceptionStage:
         if meas is not None:
             info["detected"] = True
             info["range_m"] = _f(meas.range_m)
+            info["bbox_px"] = [int(v) for v in meas.bbox_px]  # (u0, v0, u1, v1) of the detection, px
             use_vo = (self.cfg.runtime.state_source == "vision" and vo_est is not None and not vo_est.lost
                       and vo_est.t_s == frame.t_s)  # fmt: skip
             p_cam = vo_est.p_w_m if use_vo else np.asarray(pos_w_m, float)
