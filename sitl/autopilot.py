@@ -357,6 +357,20 @@ class Autopilot:
         self._event(f"mode {mode}")
         return CommandResult.ACCEPTED
 
+    def reboot(self) -> None:
+        """The ``autopilot_reboot`` fault: the commander and its MAVLink side restart while the attitude and
+        position controllers keep flying (a real reboot in the air would drop the vehicle; this models the
+        survivable part). Like a fresh boot: no offboard setpoint stream, the mode this autopilot boots in
+        (POSCTL), here holding the position and heading at the reboot; still armed in the air, disarmed on the
+        ground (PX4 boots disarmed). Parameters are kept (PX4 stores them)."""
+        self.setpoint = None
+        self.last_setpoint_t_s = -math.inf
+        self.mode = "POSCTL"
+        self._enter_hold()
+        if self.armed and self.landed:
+            self._disarm("disarmed by reboot")
+        self._event("reboot")
+
     def _enter_hold(self) -> None:
         """Hold the current position and yaw, braking from the current velocity."""
         self._hold_pos = self._pos().copy()

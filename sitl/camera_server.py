@@ -12,8 +12,9 @@ Entry point for the runner::
     server.publish(t_s, rgb, depth_mm)  # at the camera rate; never blocks on a client
     server.close()
 
-``port=0`` picks a free port (read it back from ``server.port``). ``publish`` encodes the frame
-once and hands it to every client's one-frame slot; a sender thread per client writes it out. A
+``publish(..., corrupt=MODE, rng=rng)`` sends a frame corrupted as ``corrupt_frame`` describes (the
+``camera_corrupt`` fault). ``port=0`` picks a free port (read it back from ``server.port``). ``publish``
+encodes the frame once and hands it to every client's one-frame slot; a sender thread per client writes it out. A
 slow client therefore only loses frames (counted in ``stats()``), it never stalls the caller;
 a client that takes no bytes for ``send_timeout_s`` is dropped.
 """
@@ -80,6 +81,39 @@ def encode_frame(
         fx, fy, cx, cy, DEPTH_UNIT_M, len(rgb_b), len(depth_b), crc,
     )  # fmt: skip
     return b"".join((header, rgb_b, depth_b))
+
+
+def corrupt_frame(frame: bytes, mode: str, rng: np.random.Generator) -> bytes:
+    """A wire frame (``encode_frame``) corrupted as a faulty camera link would deliver it (``camera_corrupt``
+    fault), within what the protocol lets a client detect or not:
+
+    - ``noise``: the payload replaced by random bytes, the CRC recomputed: a valid frame of garbage
+      (undetectable by the protocol; RGB noise, depth mostly beyond the 9 m range);
+    - ``crc``: a run of 64-4096 payload bytes overwritten with random bytes, the header's CRC that of the
+      original (validation step 3 fails);
+    - ``size``: the header's width one more than the image's, lengths unchanged (``rgb_len != width * height * 3``:
+      validation step 2 fails; the stream stays in step);
+    - ``truncated``: the header unchanged but only the first half of the payload sent; the next frame follows
+      at once, so a client reads into it (CRC mismatch: out of step, reconnect).
+    Random bytes from ``rng`` (the caller seeds it)."""
+    header, payload = frame[: HEADER.size], frame[HEADER.size :]
+    if mode == "noise":
+        payload = rng.bytes(len(payload))
+        fields = list(HEADER.unpack(header))
+        fields[-1] = zlib.crc32(payload)
+        return HEADER.pack(*fields) + payload
+    if mode == "crc":
+        n = int(rng.integers(64, 4097))
+        n = min(n, len(payload))
+        at = int(rng.integers(0, len(payload) - n + 1))
+        return header + payload[:at] + rng.bytes(n) + payload[at + n :]
+    if mode == "size":
+        fields = list(HEADER.unpack(header))
+        fields[5] = (fields[5] + 1) & 0xFFFF  # width
+        return HEADER.pack(*fields) + payload
+    if mode == "truncated":
+        return header + payload[: len(payload) // 2]
+    raise ValueError(f"unknown corruption {mode!r}; expected noise, crc, size or truncated")
 
 
 class _Client:
@@ -226,17 +260,23 @@ class CameraServer:
 
     # -- frames ------------------------------------------------------------------------------
 
-    def publish(self, t_s: float, rgb: np.ndarray, depth_mm: np.ndarray | None) -> int:
+    def publish(
+        self, t_s: float, rgb: np.ndarray, depth_mm: np.ndarray | None, *, corrupt: str | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> int:  # fmt: skip
         """Send one frame (RGB8 (H, W, 3) in R, G, B order; uint16 depth in mm, 0 = invalid) to all clients.
 
         Never blocks on a client. Returns the frame's sequence number. Raises ValueError on a
-        malformed image (wrong dtype / shape) or a non-finite time.
+        malformed image (wrong dtype / shape) or a non-finite time. ``corrupt`` (a fault): send it
+        corrupted by ``corrupt_frame`` (noise, crc, size, truncated) with random bytes from ``rng``.
         """
         seq = self._sequence
         with self._lock:
             clients = list(self._clients)
         if clients:
             frame = encode_frame(seq, t_s, rgb, depth_mm, self.intrinsics_px)
+            if corrupt is not None:
+                frame = corrupt_frame(frame, corrupt, rng if rng is not None else np.random.default_rng(seq))
             for c in clients:
                 c.offer(frame)
         else:

@@ -43,6 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", type=Path, default=None, help="ground-truth JSON Lines file [none]")
     p.add_argument("--log-rate", type=float, default=50.0, help="ground-truth samples per simulated second [50]")
     p.add_argument("--seed", type=int, default=None, help="seed of IMU and camera noise [the scenario's seed]")
+    p.add_argument(
+        "--fault", action="append", default=None, metavar="SPEC",
+        help="timed fault KIND@T[+DURATION][:KEY=VALUE,...] on the simulated clock, e.g. link_drop@20+2 "
+        "(repeatable; kinds and parameters in docs/sitl.md) [none]",
+    )  # fmt: skip
     p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     return p
 
@@ -69,6 +74,13 @@ def main(argv: list[str] | None = None) -> int:
         if not ok:
             print(f"slot-sitl: {msg}", file=sys.stderr)
             return 2
+    from sitl.faults import FaultError, parse_fault_spec
+
+    try:
+        faults = tuple(parse_fault_spec(spec) for spec in args.fault or [])
+    except FaultError as e:
+        print(f"slot-sitl: {e}", file=sys.stderr)
+        return 2
     opts = RunnerOptions(
         scenario=None if args.scenario.lower() == "none" else args.scenario,
         airframe=args.airframe,
@@ -81,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         camera=not args.no_camera,
         camera_port=args.camera_port,
         camera_unix_path=args.camera_unix,
+        faults=faults,
     )
     try:
         runner = SitlRunner(opts)

@@ -17,7 +17,8 @@ only here. What it does:
   turned by its heading). Acceleration alone, force (bit 512), unknown bits and other frames are ignored
   and counted (``unsupported_setpoints``). Every setpoint kind is proof of life for OFFBOARD.
 - Telemetry per endpoint at rates settable with SET_MESSAGE_INTERVAL (``DEFAULT_RATES_HZ``).
-- TIMESYNC: a request (tc1 = 0) gets a reply with tc1 = the SITL's simulated time in ns and ts1 echoed.
+- TIMESYNC: a request (tc1 = 0) gets a reply with tc1 = the SITL's simulated time since boot in ns and ts1
+  echoed (time_boot_ms / time_usec count from the same boot; without a reboot the simulated time itself).
 - The PARAM protocol with PX4's bytewise encoding (PARAM_SET echoes the value); MPC_THR_HOVER is the
   airframe's hover thrust (``sitl/airframes/*.yaml``).
 - Gimbal protocol v2 as manager (compid 1) of a non-MAVLink device (gimbal_device_id 1):
@@ -33,6 +34,9 @@ only here. What it does:
   its link back, and a link whose remote went silent falls back to it. Everything else from a stranger
   is dropped (``foreign_datagrams``). No MAVLink 2 signing (yet): when there is, only a correctly signed
   message may move a link.
+- Faults (``sitl.faults``, put in effect by the runner): ``set_faults(MavlinkFaults(...))`` takes endpoints
+  down one or both ways, suppresses or corrupts messages; ``reboot_begin()`` / ``reboot_end()`` model a
+  restart of the autopilot's MAVLink side (silent, then a new boot: time from 0, sequence from 0).
 Malformed bytes, messages for other systems, bad values and unsupported requests are ignored and
 counted in ``stats``; nothing a peer sends can raise out of ``service()``.
 
@@ -59,6 +63,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
 from sitl.autopilot import MODES, CommandResult, mode_from_main_sub
+from sitl.faults import nan_value
 from sitl.rotations import matrix_to_euler_zyx, matrix_to_quat, quat_product, quat_to_rot
 from sitl.vehicle import SimVehicle
 
@@ -201,6 +206,17 @@ class _Endpoint:
         self.interval_s = {mid: (1.0 / hz if hz > 0 else 0.0) for mid, hz in DEFAULT_RATES_HZ.items()}
         self.next_due_s: dict[int, float] = {}
         self.send_errors = 0
+        self.rx_enabled = True  # False (a fault): datagrams are read and thrown away, as lost on the link
+        self.tx_enabled = True  # False (a fault): nothing is sent (pymavlink's sequence still counts on)
+        self.rx_lost = self.tx_lost = 0  # datagrams lost to faults
+
+    def new_boot(self, sysid: int, compid: int) -> None:
+        """A restarted autopilot (``autopilot_reboot``): a fresh MAVLink state (sequence from 0, empty parser)
+        and the default message intervals."""
+        self.mav = mav.MAVLink(self, srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        self.interval_s = {mid: (1.0 / hz if hz > 0 else 0.0) for mid, hz in DEFAULT_RATES_HZ.items()}
+        self.next_due_s = {}
 
     @property
     def local_port(self) -> int:
@@ -208,6 +224,9 @@ class _Endpoint:
 
     def write(self, buf: bytes) -> None:  # file interface used by pymavlink's MAVLink.send
         if self.remote is None:
+            return
+        if not self.tx_enabled:
+            self.tx_lost += 1
             return
         try:
             self.sock.sendto(buf, self.remote)
@@ -224,6 +243,9 @@ class _Endpoint:
                 return out
             except OSError:  # e.g. ICMP port unreachable from a peer that is not there yet
                 return out
+            if not self.rx_enabled:
+                self.rx_lost += 1
+                continue
             out.append((data, addr))
 
     def remote_alive(self, now_s: float) -> bool:
@@ -262,6 +284,46 @@ class _Endpoint:
 
     def close(self) -> None:
         self.sock.close()
+
+
+@dataclass(frozen=True)
+class MavlinkFaults:
+    """The faults in effect on the MAVLink side (set by the runner from ``sitl.faults``; empty = none).
+
+    ``rx_down`` / ``tx_down``: endpoint indices that receive nothing (datagrams read and lost) / send nothing;
+    ``suppressed``: message names never sent (``imu_dropout``); ``corrupt``: message names sent with every
+    float field replaced by ``sitl.faults.nan_value`` (``telemetry_nan``, ``corrupt_values`` its ``values``)."""
+
+    rx_down: frozenset[int] = frozenset()
+    tx_down: frozenset[int] = frozenset()
+    suppressed: frozenset[str] = frozenset()
+    corrupt: frozenset[str] = frozenset()
+    corrupt_values: str = "mixed"
+
+
+#: telemetry_nan leaves these float fields alone (covariances already carry NaN = unknown)
+_NOT_CORRUPTED = {"pose_covariance", "velocity_covariance", "repr_offset_q"}
+#: telemetry_nan's absurd integers of GLOBAL_POSITION_INT: lat 180 deg, lon -200 deg, 2000 km, 327 m/s, hdg 655 deg
+_ABSURD_INTS = {"lat": 1_800_000_000, "lon": -2_000_000_000, "alt": 2_000_000_000, "relative_alt": -2_000_000_000,
+                "vx": 32767, "vy": -32767, "vz": 32767, "hdg": 65534}  # fmt: skip
+
+
+def corrupt_message(msg, n: int, values: str) -> None:
+    """Overwrite, in place, every float field of a telemetry message (arrays element-wise; not the covariances)
+    with ``nan_value(n, values)`` (signs alternating field by field), and GLOBAL_POSITION_INT's integers with
+    absurd values (``_ABSURD_INTS``). Time stamps are kept. The ``telemetry_nan`` fault."""
+    k = 0
+    for name, ftype in zip(msg.fieldnames, msg.fieldtypes, strict=True):
+        if name in _ABSURD_INTS and msg.get_type() == "GLOBAL_POSITION_INT":
+            setattr(msg, name, _ABSURD_INTS[name])
+        elif ftype == "float" and name not in _NOT_CORRUPTED:
+            old = getattr(msg, name)
+            if isinstance(old, list):
+                setattr(msg, name, [nan_value(n, values, 1 if (k + i) % 2 == 0 else -1) for i in range(len(old))])
+                k += len(old)
+            else:
+                setattr(msg, name, nan_value(n, values, 1 if k % 2 == 0 else -1))
+                k += 1
 
 
 @dataclass
@@ -313,6 +375,11 @@ class MavlinkServer:
             raise
         self.stats = ServerStats()
         self.gimbal_control = GimbalControl()
+        self.faults = MavlinkFaults()
+        self.rebooting = False  # autopilot_reboot: the MAVLink side is down (nothing in, nothing out)
+        self.boot_t_s = 0.0  # s (simulated), when the autopilot (re)booted: time_boot_ms / time_usec count from it
+        self.boots = 1
+        self._n_corrupted = 0
         self._events_sent = vehicle.autopilot.event_count
         self._param_names = sorted(vehicle.autopilot.params)
         ap = vehicle.autopilot
@@ -347,6 +414,38 @@ class MavlinkServer:
             "GIMBAL_MANAGER_SET_ATTITUDE": self._on_gimbal_manager_set_attitude,
             "GIMBAL_MANAGER_SET_PITCHYAW": self._on_gimbal_manager_set_pitchyaw,
         }
+
+    # ------------------------------------------------------------------ faults
+    def set_faults(self, faults: MavlinkFaults) -> None:
+        """Put ``faults`` in effect (replacing the previous ones); see ``MavlinkFaults``."""
+        self.faults = faults
+        self._update_links()
+
+    def _update_links(self) -> None:
+        f = self.faults
+        for i, ep in enumerate(self.endpoints):
+            ep.rx_enabled = not (self.rebooting or i in f.rx_down)
+            ep.tx_enabled = not (self.rebooting or i in f.tx_down)
+
+    def reboot_begin(self) -> None:
+        """The autopilot's MAVLink side goes down (``autopilot_reboot``): from now on nothing is received (datagrams
+        lost) and nothing is sent, until ``reboot_end``."""
+        self.rebooting = True
+        self._update_links()
+
+    def reboot_end(self) -> None:
+        """The autopilot is back with a new boot: time_boot_ms / time_usec / TIMESYNC count from now (0), MAVLink
+        sequence numbers from 0, message intervals at their defaults, nobody in gimbal control, the sysid
+        from MAV_SYS_ID (PX4 applies it on restart); events of the downtime are never sent."""
+        self.rebooting = False
+        self.boot_t_s = self.v.t_s
+        self.boots += 1
+        self.sysid = int(self.v.autopilot.params["MAV_SYS_ID"])
+        self.gimbal_control = GimbalControl()
+        self._events_sent = self.v.autopilot.event_count
+        for ep in self.endpoints:
+            ep.new_boot(self.sysid, self.compid)
+        self._update_links()
 
     # ------------------------------------------------------------------ loop
     def sockets(self) -> list[socket.socket]:
@@ -423,9 +522,15 @@ class MavlinkServer:
         producer = self._producers.get(mid)
         if producer is None:
             return False
+        f = self.faults
+        if f.suppressed and mav.mavlink_map[mid].msgname in f.suppressed:
+            return False
         msg = producer()
         if msg is None:
             return False
+        if f.corrupt and msg.get_type() in f.corrupt:
+            corrupt_message(msg, self._n_corrupted, f.corrupt_values)
+            self._n_corrupted += 1
         ep.mav.send(msg)
         return True
 
@@ -450,11 +555,13 @@ class MavlinkServer:
     # ------------------------------------------------------------------ time
     @property
     def _t_ms(self) -> int:
-        return int(self.v.t_s * 1000.0) & 0xFFFFFFFF
+        """time_boot_ms: ms since the autopilot booted (the simulated clock, restarted by a reboot)."""
+        return int((self.v.t_s - self.boot_t_s) * 1000.0) & 0xFFFFFFFF
 
     @property
     def _t_us(self) -> int:
-        return int(self.v.t_s * 1e6)
+        """time_usec: us since boot (as PX4's hrt, which ``time_usec`` carries without GPS time)."""
+        return int((self.v.t_s - self.boot_t_s) * 1e6)
 
     # ------------------------------------------------------------------ telemetry
     def _heartbeat(self):
@@ -898,13 +1005,15 @@ class MavlinkServer:
 
     def _on_timesync(self, ep: _Endpoint, msg) -> None:
         if msg.tc1 == 0:
-            ep.mav.send(mav.MAVLink_timesync_message(int(self.v.t_s * 1e9), msg.ts1))
+            ep.mav.send(mav.MAVLink_timesync_message(int((self.v.t_s - self.boot_t_s) * 1e9), msg.ts1))
 
 
 __all__ = [
     "DEFAULT_RATES_HZ",
     "MODES",
+    "MavlinkFaults",
     "MavlinkServer",
+    "corrupt_message",
     "enu_to_ned",
     "flu_to_frd",
     "param_decode",

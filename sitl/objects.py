@@ -23,10 +23,14 @@ motion waits at its start until ``t_start_s`` and then runs on motion time ``tau
   segment (kept through stops). Times are motion times (``t_start_s`` shifts them too).
 
 Velocity is the right derivative (at a waypoint the next segment's velocity).
+
+Faults (``sitl.faults``, ``object_leaves``): ``DashedMotion(base, dashes)`` adds ``Dash`` excursions, straight
+out-and-back runs off the path, to any motion (``with_dashes(robot, dashes)`` gives the robot that runs them).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -154,7 +158,66 @@ class WaypointMotion:
         return xy[i] + vel[i] * (tau_s - t[i]), vel[i].copy(), float(heading[i])
 
 
-Motion = StaticMotion | LineMotion | EllipseMotion | WaypointMotion
+@dataclass(frozen=True)
+class Dash:
+    """A straight out-and-back excursion off the path (the ``object_leaves`` fault), world ENU.
+
+    For ``t0_s <= t < t1_s`` the object is displaced by ``d(t) u``, u = (cos heading_rad, sin heading_rad),
+    d(t) = min(speed_m_s (t - t0_s), distance_m, speed_m_s (t1_s - t)) m: it runs off at ``speed_m_s``,
+    waits ``distance_m`` away and runs back, on its path again at t1_s (a triangle, peak below distance_m,
+    when the window is shorter than 2 distance_m / speed_m_s). Continuous in position.
+    """
+
+    t0_s: float
+    t1_s: float
+    heading_rad: float
+    distance_m: float = 12.0
+    speed_m_s: float = 4.0
+
+    def __post_init__(self) -> None:
+        _require(_finite(self.t0_s, self.t1_s, self.heading_rad) and self.t1_s > self.t0_s,
+                 f"dash window must be finite with t1_s > t0_s, got {self.t0_s}..{self.t1_s}")  # fmt: skip
+        _require(self.distance_m > 0 and self.speed_m_s > 0 and _finite(self.distance_m, self.speed_m_s),
+                 "dash distance_m and speed_m_s must be > 0")  # fmt: skip
+
+    def offset(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(offset_xy_m, offset velocity_xy_m_s) at time t_s (zero outside the window; right derivative)."""
+        if not self.t0_s <= t_s < self.t1_s:
+            return np.zeros(2), np.zeros(2)
+        u = np.array([math.cos(self.heading_rad), math.sin(self.heading_rad)])
+        out, back = self.speed_m_s * (t_s - self.t0_s), self.speed_m_s * (self.t1_s - t_s)
+        d = min(out, self.distance_m, back)
+        if out < self.distance_m and out <= back:
+            rate = self.speed_m_s  # running off
+        elif back < self.distance_m:
+            rate = -self.speed_m_s  # running back
+        else:
+            rate = 0.0  # waiting distance_m away
+        return d * u, rate * u
+
+
+@dataclass(frozen=True)
+class DashedMotion:
+    """A base motion with ``Dash`` excursions added (faults). Runs on absolute time (``t_start_s`` = 0): the base
+    motion keeps its own start (waits at its start until then), the dashes use absolute times."""
+
+    base: StaticMotion | LineMotion | EllipseMotion | WaypointMotion
+    dashes: tuple[Dash, ...] = ()
+    t_start_s: float = 0.0
+
+    def state(self, tau_s: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """(xy_m, v_xy_m_s, yaw_rad) at time tau_s (= t_s: this motion starts at 0); the yaw is the base path's."""
+        t0 = self.base.t_start_s
+        xy, v, yaw = self.base.state(max(0.0, tau_s - t0))
+        if tau_s < t0:
+            v = np.zeros(2)
+        for d in self.dashes:
+            dxy, dv = d.offset(tau_s)
+            xy, v = xy + dxy, v + dv
+        return xy, v, yaw
+
+
+Motion = StaticMotion | LineMotion | EllipseMotion | WaypointMotion | DashedMotion
 
 
 @dataclass(frozen=True)
@@ -222,6 +285,14 @@ class GroundRobot:
         """Body-to-world rotation (yaw about world z)."""
         c, s = math.cos(self.yaw_rad(t_s)), math.sin(self.yaw_rad(t_s))
         return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def with_dashes(robot: GroundRobot, dashes) -> GroundRobot:
+    """``robot`` with ``Dash`` excursions added to its motion (the same robot when there are none)."""
+    dashes = tuple(dashes)
+    if not dashes:
+        return robot
+    return dataclasses.replace(robot, motion=DashedMotion(robot.motion, dashes))
 
 
 def _pair(d: dict, key: str, default=None) -> tuple[float, float]:

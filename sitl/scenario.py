@@ -9,6 +9,7 @@ Entry points::
     sc.vehicle_position_w_m, sc.vehicle_yaw_rad, sc.duration_s, sc.seed
     sc.camera_errors                         # sitl.camera_errors.CameraErrors (make_camera uses it)
     sc.attitude_error(rng)                   # AttitudeErrorProcess for SimVehicle(attitude_error=...), or None
+    sc.faults                                # timed faults (sitl.faults.Fault), applied by sitl.runner
 
 Bad input raises :class:`ScenarioError` (a ValueError) with one line naming the file and the key
 path, e.g. ``scenario line.yaml: object.motion.speed_m_s must be a finite number, got 'fast'``.
@@ -49,6 +50,9 @@ Schema (every key except ``object.motion`` is optional; defaults in brackets; wo
       blur: {defocus_sigma_px: 0.5, exposure_s: 0.008}  # px, s; or off
       latency: {mean_s: 0.030, jitter_s: 0.005}         # s, uniform +- jitter; or off
       attitude: {tilt_std_rad: 0.00873, yaw_std_rad: 0.01745, tau_s: 20.0}  # rad, s; or off
+    faults:                           # timed faults, off unless listed (sitl/faults.py, docs/sitl.md) [none]
+      - {kind: link_drop, t_s: 20.0, duration_s: 2.0}        # s on the simulated clock; + the kind's params
+      - gcs_mode_switch@30:mode=POSCTL                        # or the --fault grammar as a string
 """
 
 from __future__ import annotations
@@ -64,6 +68,7 @@ import yaml
 
 from .camera import Camera, CameraSpec
 from .camera_errors import AttitudeError, AttitudeErrorProcess, BlurError, CameraErrors, DepthError, LatencyError
+from .faults import Fault, FaultError, faults_from_list
 from .objects import ArucoTag, GroundRobot, motion_from_dict
 from .world import Area, Box, World, WorldLayout, build_world
 
@@ -98,6 +103,7 @@ class Scenario:
     camera: CameraSpec
     source: str
     camera_errors: CameraErrors | None = None  # None: the legacy model, CameraErrors.legacy(camera)
+    faults: tuple[Fault, ...] = ()  # timed faults (sitl.faults), applied by the runner
 
     def world(self) -> World:
         """The ground and its boxes / walls (textures generated on first use, cached per layout)."""
@@ -345,11 +351,18 @@ def _camera_errors_checked(d: dict) -> CameraErrors | None:
     return errors
 
 
+def _faults(d: dict) -> tuple[Fault, ...]:
+    try:
+        return faults_from_list(d.get("faults"))
+    except FaultError as exc:
+        raise _Bad("", str(exc)) from None
+
+
 def scenario_from_dict(d, source: str = "<dict>", default_name: str = "scenario") -> Scenario:
     """Validate a scenario mapping; ScenarioError naming ``source`` and the key path."""
     try:
         d = _map(d, "", {"name", "description", "duration_s", "seed", "world", "object", "vehicle", "camera",
-                         "camera_errors"})  # fmt: skip
+                         "camera_errors", "faults"})  # fmt: skip
         if not d:
             raise _Bad("", "is empty (needs at least object.motion)")
         v = _map(d.get("vehicle"), "vehicle", {"position_m", "yaw_rad"})
@@ -374,6 +387,7 @@ def scenario_from_dict(d, source: str = "<dict>", default_name: str = "scenario"
             camera=_camera(d),
             source=source,
             camera_errors=_camera_errors_checked(d),
+            faults=_faults(d),
         )
     except _Bad as exc:
         raise ScenarioError(f"scenario {source}: {exc}") from None

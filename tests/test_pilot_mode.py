@@ -56,7 +56,7 @@ def _ground_truth(path: Path) -> list[dict]:
     rows = []
     for line in path.read_text().splitlines():
         r = json.loads(line)
-        if "header" not in r:
+        if "header" not in r and "t_s" in r:  # samples only (not fault start / end lines)
             rows.append(r)
     return rows
 

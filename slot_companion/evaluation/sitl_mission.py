@@ -95,7 +95,7 @@ def ground_truth_summary(path: str | Path, cam_cfg) -> dict:
                 r = json.loads(line)
             except ValueError:
                 continue
-            if "header" in r:
+            if "header" in r or "t_s" not in r:  # the header, fault start / end lines
                 continue
             last = r
             if not modes or modes[-1][1] != r["mode"]:
@@ -222,6 +222,7 @@ def fly(
         summary["ground_truth"] = gt
         landed = not gt["final"]["armed"] and gt["final"]["landed_state"] == 1
         summary["ok"] = bool(result.ok and landed and gt["offboard_s"] >= 0.9 * duration_s)
+        summary["plot"] = _plot(log_path, gt_path, config)
     except (OSError, ValueError, KeyError) as exc:
         summary["summary_error"] = str(exc)
         summary["ok"] = False
@@ -230,6 +231,21 @@ def fly(
         except OSError:
             pass
     return result, summary
+
+
+def _plot(log_path, gt_path, config) -> str | None:
+    """The flight's figure next to its log (``evaluation.plots``); None (and the reason logged) if it fails."""
+    import logging
+
+    from .plots import fig_flight, load_flight
+
+    try:
+        track = load_flight(log_path, gt_path)
+        oc = config.ot_mpc
+        return fig_flight(track, Path(log_path).with_suffix(".png"), (oc.d_min_m, oc.d_max_m))
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
+        logging.getLogger(__name__).warning("no flight plot: %s", exc)
+        return None
 
 
 def fly_command(config, args) -> int:
