@@ -40,9 +40,12 @@ sensor_model:                     # V = R_beta diag(rho^-2 e_rho, rho^-1 e_beta,
   # [chosen] The paper gives the form of V (6) but prints no values for e_rho, e_beta. These are the range
   # and bearing stds of the objective check in the project's references (range std 0.2 r, lateral std
   # 0.02 sqrt(r)): range much less precise than bearing, as on a real RGB-D camera, and the planners'
-  # thresholds (view_planner.trace_min, w_t) are tuned to them. NOT the SITL detector's error: the NEES
-  # test measures 1.7e-7 / 5.4e-7 (ArUco) and 6.2e-7 / 5.8e-7 (colour) [measured here], about 1e5x (e_rho)
-  # and 700x (e_beta) smaller; config/sensor_sitl.yaml and sensor_sitl_colour.yaml hold those values.
+  # thresholds (view_planner.trace_min, w_t) are tuned to them. NOT the SITL camera's error: every SITL
+  # `eval` flight applies slot_companion/config/sitl_sensor.yaml instead, measured by `slot-companion eval
+  # calibrate` on the lab scenarios' L515-like camera with the autopilot's attitude error (e_rho ~2e-6,
+  # e_beta ~3e-4: range far more precise than bearing). config/sensor_sitl.yaml and
+  # sensor_sitl_colour.yaml hold the legacy (error-free) SITL camera's detector noise. On a real vehicle,
+  # measure your camera + detector + attitude estimate the same way against a reference (e.g. mocap).
   e_rho: 0.04                     # range variance = r^2 e_rho (std 0.2 r)  [chosen: see above]
   e_beta: 4.0e-4                  # lateral variance = r e_beta (m^2 at r m) [chosen: see above]
 

@@ -90,6 +90,8 @@ def add_eval_args(parser: argparse.ArgumentParser, add_config) -> None:
                        ("table2", "Table II: SL-MPC vs PAMPC localization in scenarios 1-3")):  # fmt: skip
         p = sub.add_parser(name, help=text, description=text)
         _common(p, add_config, multi=True)
+        p.add_argument("--readme", metavar="FILE",
+                       help=f"also put the table between <!-- eval {name} --> and <!-- /eval {name} --> in FILE")
         if name == "table2":
             p.add_argument("--state-source", choices=("autopilot", "vision"), default="vision",
                            help="vision: fly on the visual estimate (GPS-denied); autopilot: isolate the planners")
@@ -207,6 +209,11 @@ def _run_cells(args, cells: list[ex.Cell], command_line: str) -> int:
         written = write_table(out, c if c != "run" else "run", table, command_line, figs)
         if not args.json:
             print(f"wrote {', '.join(written)} and {len(figs)} figures", file=sys.stderr)
+    if getattr(args, "readme", None):
+        from .report import MARKDOWN, splice_into
+
+        if not splice_into(Path(args.readme), c, MARKDOWN[c](table), command_line):
+            print(f"warning: no <!-- eval {c} --> block in {args.readme}: not changed", file=sys.stderr)
     if args.json:
         print(json.dumps({"rows": table}))
     else:
