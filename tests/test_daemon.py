@@ -339,3 +339,22 @@ async def test_a_perception_process_that_dies_is_started_again(tmp_path, monkeyp
         with contextlib.suppress(asyncio.CancelledError):
             await task
     assert d.counters.perception_restarts >= 2 and d.counters.frames == 0
+
+
+def test_live_status_line_says_phase_distance_view_cycle_and_late_share():
+    from types import SimpleNamespace
+
+    cfg = load_config()
+    t = [100.0]
+    d = CompanionDaemon(cfg, SimpleNamespace(), SimpleNamespace(), clock=lambda: t[0])
+    assert "distance   -  m" in d.status_line() and "object in view -" in d.status_line()
+    d.set_phase("offboard")
+    t[0] += 12.5
+    d.control.last_status = {"ot_mpc": {"distance_m": 1.534}, "object": {"seen": True, "time_since_update_s": 0.1}}
+    d.counters.solve_ms += [3.0, 12.25]
+    d.counters.cycles, d.counters.missed_deadlines = 200, 5
+    line = d.status_line()
+    assert line.startswith("offboard") and "t   12.5 s" in line and "distance 1.53 m" in line
+    assert "object in view yes" in line and "cycle 12.2 ms" in line and "late   2 %" in line
+    d.control.last_status["object"]["time_since_update_s"] = 0.8
+    assert "object in view no" in d.status_line()

@@ -184,8 +184,10 @@ def fly(
     duration_s: float = 20.0,
     seed: int | None = None,
     log_dir: str | None = None,
+    on_status=None,
 ) -> tuple[MissionResult, dict]:
-    """Fly the SITL mission; returns (result, summary). ``summary["ok"]``: mission completed, OFFBOARD held
+    """Fly the SITL mission; returns (result, summary). ``on_status(line)``: the daemon's live status line
+    twice a second, then ``on_status(None)`` at the end. ``summary["ok"]``: mission completed, OFFBOARD held
     for the duration and the vehicle ended landed and disarmed (by ground truth)."""
     from sitl.scenario import load_scenario  # the mission runner may import sitl
 
@@ -205,7 +207,10 @@ def fly(
         result, log_path = asyncio.run(serve(
             config, url=f"udpin:127.0.0.1:{mav_port}", camera_url=f"sitl://127.0.0.1:{cam_port}",
             mission=mission, log_dir=str(out_dir), seed=0 if seed is None else seed, start_mode="auto",
+            on_status=on_status,
         ))  # fmt: skip
+        if on_status is not None:
+            on_status(None)  # end the live line
     finally:
         sitl_rc = stop_sitl(proc)
     summary: dict = {"result": result.status, "reason": result.reason, "wall_s": round(time.monotonic() - t0, 1),
@@ -248,6 +253,14 @@ def _plot(log_path, gt_path, config) -> str | None:
         return None
 
 
+def _live_line(line: str | None) -> None:
+    """The terminal's one-line status, rewritten in place; None ends it."""
+    if line is None:
+        print(file=sys.stderr)
+    else:
+        print("\r" + line[:160], end="", file=sys.stderr, flush=True)
+
+
 def fly_command(config, args) -> int:
     """``slot-companion fly``: print the summary; exit 0 when ``summary["ok"]``, 1 otherwise, 2 bad input."""
     import logging
@@ -256,9 +269,10 @@ def fly_command(config, args) -> int:
     if not args.duration > 0:
         print("error: --duration must be > 0", file=sys.stderr)
         return 2
+    live = None if args.json or not sys.stderr.isatty() else _live_line
     try:
         _, summary = fly(config, scenario=args.scenario, duration_s=args.duration, seed=args.seed,
-                         log_dir=args.log_dir)  # fmt: skip
+                         log_dir=args.log_dir, on_status=live)  # fmt: skip
     except (LinkError, ValueError, OSError) as exc:  # e.g. an unwritable log directory: one line, no traceback
         print(f"error: {exc}", file=sys.stderr)
         return 2

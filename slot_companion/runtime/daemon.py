@@ -40,6 +40,10 @@ from .telemetry import TELEMETRY, Telemetry
 
 log = logging.getLogger(__name__)
 
+#: s, period of the live status line (``on_status``)
+STATUS_PERIOD_S = 0.5
+
+
 @dataclass
 class Counters:
     cycles: int = 0
@@ -146,8 +150,11 @@ class CompanionDaemon:
         notifier: SystemdNotifier | None = None,
         clock: Callable[[], float] = time.monotonic,
         start_mode: str | None = None,
+        on_status: Callable[[str], None] | None = None,
     ) -> None:
+        """``on_status``: called with :meth:`status_line` every ``STATUS_PERIOD_S`` (a terminal's live line)."""
         self.cfg, self.pipeline, self.link = config, pipeline, link
+        self.on_status = on_status
         self.start_mode = start_mode or config.runtime.start_mode
         if self.start_mode not in ("pilot", "auto"):
             raise ValueError(f"start_mode must be 'pilot' or 'auto', got {self.start_mode!r}")
@@ -306,6 +313,31 @@ class CompanionDaemon:
                 self.notifier.notify("WATCHDOG=1")
             await asyncio.sleep(period)
 
+    def status_line(self) -> str:
+        """One line: phase, time (s), distance to the object (m, the plan's), object in view, the last
+        cycle time (ms) and the share of cycles over the control period so far."""
+        st = self.control.last_status or {}
+        ot = st.get("ot_mpc") or {}
+        obj = st.get("object") or {}
+        c = self.counters
+        d = ot.get("distance_m")
+        since = obj.get("time_since_update_s")
+        seen = "-" if not obj.get("seen") else ("yes" if since is not None and since < 0.5 else "no")
+        cyc = f"{c.solve_ms[-1]:4.1f}" if c.solve_ms else "  - "
+        late = f"{100.0 * c.missed_deadlines / c.cycles:3.0f} %" if c.cycles else "  - "
+        dist = f"{d:4.2f}" if d is not None else "  - "
+        return (f"{self.phase:<14s} t {self.now():6.1f} s  distance {dist} m  object in view {seen:<3s}  "
+                f"cycle {cyc} ms  late {late}")
+
+    async def _status_task(self) -> None:
+        while True:
+            await asyncio.sleep(STATUS_PERIOD_S)
+            try:
+                self.on_status(self.status_line())
+            except (OSError, ValueError):  # a closed terminal must not end the session
+                self.on_status = None
+                return
+
     # ------------------------------------------------------------------ the session
     async def run(self) -> MissionResult:
         """Run the session; never raises for link, autopilot or pipeline trouble (see the result)."""
@@ -315,6 +347,8 @@ class CompanionDaemon:
                        asyncio.create_task(self.streamer.run(), name="setpoints")]  # fmt: skip
         if self.camera_url:
             self._tasks.append(asyncio.create_task(self.control.camera(), name="camera"))
+        if self.on_status is not None:
+            self._tasks.append(asyncio.create_task(self._status_task(), name="status"))
         seq = sequencer_for(self)
         result = MissionResult("error")
         try:

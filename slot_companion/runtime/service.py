@@ -52,9 +52,11 @@ async def serve(
     install_signal_handlers: bool = True,
     pipeline=None,
     start_mode: str | None = None,
+    on_status=None,
 ) -> tuple[MissionResult, str | None]:
     """Connect (``mavlink.url`` unless ``url``), open the camera (``None`` / ``"none"`` = no camera), run one
-    session in ``start_mode`` (``runtime.start_mode`` unless given) with the real pipeline (or ``pipeline``).
+    session in ``start_mode`` (``runtime.start_mode`` unless given) with the real pipeline (or ``pipeline``);
+    ``on_status(line)`` gets the daemon's live status line twice a second.
     Returns (result, flight-log path); the MAVLink telemetry log (``mavlink.tlog``) is the same path with
     ``.tlog``. Raises ``LinkError`` / ``ValueError`` for bad URLs and key files before anything flies."""
     from ..perception.frames import Intrinsics
@@ -84,7 +86,7 @@ async def serve(
         await link.start()
         daemon = CompanionDaemon(
             config, pipeline, link, camera_url=camera_url, frame_clock=frame_clock_for(camera_url or ""),
-            flight_log=flight_log, mission=mission, notifier=notifier, start_mode=mode,
+            flight_log=flight_log, mission=mission, notifier=notifier, start_mode=mode, on_status=on_status,
         )  # fmt: skip
         if install_signal_handlers:
             for sig in (signal.SIGINT, signal.SIGTERM):
