@@ -201,9 +201,13 @@ def test_device_source_on_a_missing_device_is_a_clear_error():
     src = OpenCVFrameSource(97, INTR)
     with pytest.raises(FrameSourceClosed, match="cannot open camera device 97"):
         src.read()
-    src = open_frame_source("/nonexistent/video.mp4", INTR)
+    with pytest.raises(ValueError, match="no such video file"):
+        open_frame_source("/nonexistent/video.mp4", INTR)
+    with pytest.raises(ValueError, match="unknown scheme 'bogus'"):
+        open_frame_source("bogus://x", INTR)
+    bad = open_frame_source(__file__, INTR)  # exists, but is not a video: the first read says so
     with pytest.raises(FrameSourceClosed, match="cannot open video source"):
-        src.read()
+        bad.read()
 
 
 def test_factory():

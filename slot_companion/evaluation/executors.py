@@ -50,7 +50,7 @@ class DaskExecutor:
         except ImportError as exc:
             raise ExecutorError("--scheduler needs the optional extra: pip install 'slot-companion[dask]'") from exc
         try:
-            self.client = Client(address, timeout="10s")
+            self.client = Client(address, timeout="5s")
         except (OSError, TimeoutError, ValueError) as exc:
             raise ExecutorError(f"cannot reach the Dask scheduler {address}: {exc}") from exc
 

@@ -392,8 +392,9 @@ def open_frame_source(url: str, intrinsics: Intrinsics, timeout_s: float = 1.0) 
     """Build a source from a URL-like string.
 
     ``sitl://HOST:PORT`` or ``sitl+unix:///path/to/socket`` (SITL camera server),
-    ``folder:///path/to/recording`` (replay), ``device:N`` (OpenCV device index N), anything
-    else (``rtsp://...``, a video file) goes to OpenCV as is.
+    ``folder:///path/to/recording`` (replay), ``device:N`` (OpenCV device index N), a stream of
+    ``STREAM_SCHEMES`` (``rtsp://...``) or an existing video file goes to OpenCV as is; anything else
+    is a ValueError naming the URL.
     """
     if url.startswith("sitl+unix://"):
         return SitlCameraSource(unix_path=url[len("sitl+unix://") :], timeout_s=timeout_s)
@@ -409,4 +410,14 @@ def open_frame_source(url: str, intrinsics: Intrinsics, timeout_s: float = 1.0) 
         if not index.isdigit():
             raise ValueError(f"camera URL {url!r}: expected device:N")
         return OpenCVFrameSource(int(index), intrinsics)
+    scheme, sep, _ = url.partition("://")
+    if sep and scheme.lower() not in STREAM_SCHEMES:
+        raise ValueError(f"camera URL {url!r}: unknown scheme {scheme!r} (expected sitl://HOST:PORT, sitl+unix://PATH, "
+                         f"folder://PATH, device:N, {'/'.join(sorted(STREAM_SCHEMES))}:// or a video file)")
+    if not sep and not Path(url).exists():  # a video file or a device node (/dev/video0)
+        raise ValueError(f"camera URL {url!r}: no such video file (or give sitl://, folder://, device:N, a stream)")
     return OpenCVFrameSource(url, intrinsics)
+
+
+#: URL schemes handed to OpenCV (FFmpeg / GStreamer) as streams
+STREAM_SCHEMES = frozenset({"rtsp", "rtsps", "rtmp", "http", "https", "udp", "tcp", "srt", "file"})
