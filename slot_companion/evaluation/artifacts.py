@@ -83,6 +83,7 @@ def draw_overlay(rgb: np.ndarray, snap, intr: Intrinsics, label: str = "") -> np
                 if 0 <= uu < intr.width_px and 0 <= vv < intr.height_px:
                     cv2.circle(img, (int(uu), int(vv)), 2, (0, 255, 255), -1)
         text = f"{label}  t={snap.t_s:.1f}s  features {0 if vo is None or vo.lost else len(vo.points_w_m)}"
+        cv2.rectangle(img, (0, 0), (img.shape[1], 22), (0, 0, 0), -1)  # readable on a white view
         cv2.putText(img, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     return img
 
