@@ -65,7 +65,7 @@ def test_protocol_cells():
         ("lab_station", "ot_mpc", "sl_mpc"), ("lab_station", "ot_mpc", "pampc"),
         ("lab_ellipse", "naive", "sl_mpc"), ("lab_ellipse", "naive", "pampc"),
         ("lab_ellipse", "ot_mpc", "sl_mpc"), ("lab_ellipse", "ot_mpc", "pampc")]  # fmt: skip
-    assert all(c.state_source == "vision" for c in t2)
+    assert all(c.state_source == "vision" and "runtime.vision_estimator=vio" in c.overrides() for c in t2)
     assert "ot_mpc.w_p=0" in ex.Cell("lab_ellipse", "naive", "pampc").overrides()
     with pytest.raises(ValueError, match="--high"):
         ex.Cell("lab_ellipse", "fast", "pampc")

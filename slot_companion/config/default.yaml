@@ -181,6 +181,9 @@ runtime:
   view_planner_rate_hz: 10.0      # Hz [chosen: hand-set]
   low_level: sl_mpc               # sl_mpc | pampc (baseline) [paper: SL-MPC is the method]
   state_source: autopilot         # autopilot (MAVLink telemetry) | vision (VO) [chosen: VO is lost over white floor]
+  # vision_estimator [chosen: vo until the daemon forwards HIGHRES_IMU to the perception process; the
+  # lockstep evaluator feeds the SITL's IMU, and eval table2 flies on vio]
+  vision_estimator: vo            # vo (RGB-D visual odometry) | vio (visual-inertial, needs the IMU) [chosen: see above]
   setpoint_type: attitude         # attitude (type_mask 7) | body_rate (type_mask 128) [chosen: hand-set]
   flight_altitude_m: 1.5          # m, takeoff and initial altitude [chosen: hand-set]
   log_dir: logs                   # flight logs, relative to the working directory [chosen: interface]

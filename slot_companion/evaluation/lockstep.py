@@ -16,6 +16,8 @@
   estimate: the true position and velocity, as PX4's EKF with mocap gives them, and the attitude
   with the scenario's ``camera_errors.attitude`` error) and the snapshots that have arrived go to
   :class:`Pipeline.step`;
+- with ``runtime.vision_estimator: vio`` the vehicle is stepped at the IMU's rate and the SITL's seeded
+  IMU samples up to each frame's capture go to perception with the frame;
 - the setpoint goes to the autopilot as PX4 takes it: the first one, then OFFBOARD (PX4 refuses
   OFFBOARD without a setpoint stream), attitude + thrust (``runtime.setpoint_type: attitude``) or
   body rates + thrust (``body_rate``), gimbal angle targets;
@@ -170,6 +172,8 @@ def run_lockstep(
     pending: list = []  # (t available, snapshot, true camera (p, R) at its capture) in frame order
     captured: dict = {}  # capture time -> true camera (p_w_m, R_w_c), until the frame is delivered
     history: deque = deque(maxlen=int(2.0 / dt))  # the autopilot's states of the last 2 s
+    imu: list = []  # IMU samples not yet given to perception (vision_estimator: vio)
+    imu_sub = int(math.ceil(veh.af.imu.rate_hz * dt - 1e-9)) if rt.vision_estimator == "vio" else 0
     log = open(log_path, "w") if log_path is not None else None  # noqa: SIM115 - closed in finally
     exit_status, message = ExitStatus.COMPLETED, f"flew {duration:.1f} s"
     offboard = False
@@ -196,8 +200,10 @@ def run_lockstep(
                 next_frame_t += frame_dt
             for df in cam.delivered(t + 1e-9):
                 p0 = time.perf_counter()
+                n_imu = sum(1 for s_ in imu if s_.t_s <= df.t_capture_s + 1e-9)
+                upto, imu = imu[:n_imu], imu[n_imu:]
                 snap = pipe.perceive(Frame(df.t_capture_s, intr, df.rgb, df.depth_mm),
-                                     _state_at(history, df.t_capture_s))  # fmt: skip
+                                     _state_at(history, df.t_capture_s), upto)  # fmt: skip
                 perceive_ms = (perceive_ms or 0.0) + (time.perf_counter() - p0) * 1e3
                 truth = captured.pop(df.t_capture_s)
                 if snap is not None:
@@ -265,7 +271,12 @@ def run_lockstep(
                 exit_status = ExitStatus.OBJECT_LOST
                 message = f"object lost at t = {t:.2f} s; landing (failsafe.object_lost_action = land)"
                 break
-            veh.step(dt)
+            if imu_sub:  # the IMU at its rate, for the visual-inertial estimator
+                for _ in range(imu_sub):
+                    veh.step(dt / imu_sub)
+                    imu.append(veh.read_imu())
+            else:
+                veh.step(dt)
             p, R = veh.pos_w_m, veh.R_wb
             if not (np.all(np.isfinite(p)) and np.all(np.isfinite(R))):
                 exit_status, message = ExitStatus.CRASHED, f"non-finite vehicle state at t = {t + dt:.2f} s"

@@ -2,7 +2,9 @@
 
 For each frame (camera rate, its own worker in the daemon; at the frame instant in lockstep): the object
 measurement z, V ((5a), (6)) with the camera attitude of the vehicle state at the frame; visual odometry
-(the object's image region excluded; started at the first frame from that pose); VO inlier landmarks ->
+(the object's image region excluded; started at the first frame from that pose), or with
+``runtime.vision_estimator: vio`` the visual-inertial estimator fed the IMU samples up to the frame
+(started at the first frame from the vehicle state, then on its own); VO / VIO inlier landmarks ->
 the feature map, in the frame the planners fly in (with ``state_source: autopilot`` each frame's
 landmarks are placed relative to the autopilot's camera pose, so that VO drift does not move the map).
 
@@ -24,6 +26,7 @@ import numpy as np
 
 from ..config import Config
 from ..geometry import gimbal_rotation, quat_to_rot
+from ..localization.vio import VioEstimate, VisualInertialOdometry
 from ..localization.visual_odometry import VisualOdometry, VoEstimate
 from ..perception.feature_map import FeatureMap
 from ..perception.frames import Frame
@@ -67,14 +70,19 @@ class PerceptionStage:
         self.feature_map.clear()
         self.detector.detector.reset()
         self.vo = VisualOdometry.from_config(self.cfg)
+        self.vio = VisualInertialOdometry.from_config(self.cfg) if self.cfg.runtime.vision_estimator == "vio" else None
         self._vo_started = False
 
     def process(self, frame: Frame, pos_w_m: np.ndarray, q_wb: np.ndarray,
-                gimbal_rad: np.ndarray) -> PerceptionSnapshot:  # fmt: skip
+                gimbal_rad: np.ndarray, imu=(), vel_w_m_s=None) -> PerceptionSnapshot:  # fmt: skip
         """Perceive ``frame`` taken with the vehicle at ``pos_w_m`` (m, world), attitude ``q_wb`` and gimbal
-        joint angles ``gimbal_rad`` (the vehicle state at the frame; finite, checked by the caller)."""
+        joint angles ``gimbal_rad`` (the vehicle state at the frame; finite, checked by the caller).
+        ``imu``: the IMU samples since the previous frame, up to this one (objects with ``t_s``,
+        ``gyro_rad_s``, ``accel_m_s2``, body FLU), for ``vision_estimator: vio``; ``vel_w_m_s`` the
+        vehicle's velocity (m/s, world), which starts the VIO."""
         c0 = time.perf_counter()
-        R_w_c = quat_to_rot(q_wb) @ gimbal_rotation(gimbal_rad, self.axes)
+        R_b_c = gimbal_rotation(gimbal_rad, self.axes)
+        R_w_c = quat_to_rot(q_wb) @ R_b_c
         info: dict = {"t_s": _f(frame.t_s), "detected": False}
         errors = 0
         meas = None
@@ -84,17 +92,23 @@ class PerceptionStage:
             errors += 1
             info["error"] = f"object perception: {exc}"
         vo_est = None
-        if frame.depth_mm is not None:
+        if frame.depth_mm is not None and self.vio is not None:
+            try:
+                vo_est = self._vio_step(frame, pos_w_m, q_wb, R_b_c, imu, vel_w_m_s,
+                                        () if meas is None else (meas.bbox_px,))  # fmt: skip
+                if vo_est is not None and not vo_est.lost and len(vo_est.points_w_m):
+                    self.feature_map.insert(self._map_frame(vo_est, pos_w_m, R_w_c), frame.t_s)
+            except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
+                errors += 1
+                info["error"] = f"visual-inertial odometry: {exc}"
+        elif frame.depth_mm is not None:
             try:
                 if not self._vo_started:
                     self.vo.reset(frame.t_s, pos_w_m, R_w_c)
                     self._vo_started = True
                 vo_est = self.vo.step(frame, R_w_c, exclude_boxes=() if meas is None else (meas.bbox_px,))
                 if not vo_est.lost and len(vo_est.points_w_m):
-                    pts = vo_est.points_w_m
-                    if self.cfg.runtime.state_source != "vision":  # the map lives in the frame the planners fly in
-                        pts = pos_w_m + ((pts - vo_est.p_w_m) @ vo_est.R_w_c) @ R_w_c.T
-                    self.feature_map.insert(pts, frame.t_s)
+                    self.feature_map.insert(self._map_frame(vo_est, pos_w_m, R_w_c), frame.t_s)
             except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
                 errors += 1
                 info["error"] = f"visual odometry: {exc}"
@@ -108,8 +122,44 @@ class PerceptionStage:
             p_cam = vo_est.p_w_m if use_vo else np.asarray(pos_w_m, float)
             obs = ObjectObservation(meas.z_c_m, meas.V_c_m2, R_w_c, p_cam, float(meas.range_m))
         feats = self.feature_map.points_w_m()
+        if self.vio is not None:
+            info["vio_imu_rejected"] = self.vio.n_rejected_imu
         return PerceptionSnapshot(float(frame.t_s), obs, vo_est, np.array(feats, copy=True), info, errors,
                                   time.perf_counter() - c0)  # fmt: skip
+
+    def _map_frame(self, est: VoEstimate, pos_w_m: np.ndarray, R_w_c: np.ndarray) -> np.ndarray:
+        """The estimate's landmarks in the frame the planners fly in: as estimated with ``state_source:
+        vision``; else placed relative to the autopilot's camera pose, so that drift does not move the map."""
+        pts = est.points_w_m
+        if self.cfg.runtime.state_source != "vision":
+            pts = pos_w_m + ((pts - est.p_w_m) @ est.R_w_c) @ R_w_c.T
+        return pts
+
+    def _vio_step(self, frame, pos_w_m, q_wb, R_b_c, imu, vel_w_m_s, boxes) -> VoEstimate | None:
+        """Feed the IMU samples then the frame to the VIO (started at the first frame from the given state);
+        its estimate as a :class:`VoEstimate` of the camera (eq. (2): camera position = body position)."""
+        vio = self.vio
+        if not vio.initialized:
+            v0 = np.zeros(3) if vel_w_m_s is None else np.asarray(vel_w_m_s, float)
+            vio.initialize(frame.t_s, pos_w_m, q_wb, v0)
+            imu = [s_ for s_ in imu if s_.t_s > frame.t_s]  # samples before the start are not the VIO's
+        for s_ in imu:
+            vio.imu(s_.t_s, s_.gyro_rad_s, s_.accel_m_s2)
+        est = vio.frame(frame, R_b_c, exclude_boxes=boxes)
+        return None if est is None else vio_as_vo(est, R_b_c)
+
+
+def vio_as_vo(est: VioEstimate, R_b_c: np.ndarray) -> VoEstimate:
+    """A VIO estimate in the VO's terms (camera pose, [p, theta] covariance), for the rest of the pipeline."""
+    P = est.cov_15
+    idx = np.r_[0:3, 6:9]
+    return VoEstimate(
+        t_s=float(est.t_s), p_w_m=np.asarray(est.p_w_m, float), R_w_c=quat_to_rot(est.q_wb) @ R_b_c,
+        v_w_m_s=np.asarray(est.v_w_m_s, float), cov_6=P[np.ix_(idx, idx)], cov_v=P[3:6, 3:6],
+        n_inliers=int(est.n_inliers), n_tracked=int(est.n_inliers), lost=bool(est.lost),
+        reset_counter=int(est.reset_counter), keyframe_id=int(est.keyframe_id), quality_pct=int(est.quality_pct),
+        points_w_m=np.asarray(est.landmarks_w_m, float).reshape(-1, 3),
+    )  # fmt: skip
 
 
 def _f(x) -> float | None:

@@ -314,13 +314,14 @@ class Pipeline:
             return None
         return self.supervisor.hover(t, float(quat_to_euler(st.q_wb)[2]), st.gimbal_angles_rad, reason=reason)
 
-    def perceive(self, frame: Frame, state: VehicleState) -> PerceptionSnapshot | None:
-        """The perception stage on ``frame`` at ``state`` (the vehicle at the frame); None for a malformed
-        state. For a worker that runs perception beside the control cycle."""
+    def perceive(self, frame: Frame, state: VehicleState, imu=()) -> PerceptionSnapshot | None:
+        """The perception stage on ``frame`` at ``state`` (the vehicle at the frame), with the IMU samples
+        since the previous frame (``runtime.vision_estimator: vio``); None for a malformed state. For a
+        worker that runs perception beside the control cycle."""
         st = self._checked_state(state)
         if st is None:
             return None
-        return self.perception.process(frame, st.pos_w_m, st.q_wb, st.gimbal_angles_rad)
+        return self.perception.process(frame, st.pos_w_m, st.q_wb, st.gimbal_angles_rad, imu, st.vel_w_m_s)
 
     def _fuse(self, snap: PerceptionSnapshot) -> dict:
         """A perception snapshot -> object estimators, VO estimate, feature map. Returns the frame's status."""
