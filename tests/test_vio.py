@@ -1,9 +1,8 @@
-"""Visual-inertial odometry (issue 12): unit behaviour, and the Show on seeded SITL flights.
+"""Visual-inertial odometry (issue 12): unit behaviour of :class:`VisualInertialOdometry`.
 
-The flights are :func:`slot_companion.evaluation.vio_bench.fly_orbit` (the ``vio`` bench entry's):
-``SimVehicle`` physics + autopilot + gimbal hovering still for 1.5 s (the VIO initializes from
-it), then the perception bench's orbit; IMU = the vehicle's (250 Hz, seeded), frames rendered by
-``sitl.camera`` (seeded), blank windows = white frames without corners. Truth only scores.
+Initialization on a still IMU, bad inputs, parameters from the config. The Show on seeded SITL
+flights (30 s textured orbit ATE, 3 s without features, re-anchoring, NEES over seeds) is in
+tests/test_vio_sitl.py.
 """
 
 from __future__ import annotations
@@ -15,37 +14,12 @@ import pytest
 
 from slot_companion.config import load_config
 from slot_companion.config.schema import VioConfig
-from slot_companion.evaluation.metrics import ate_rmse
-from slot_companion.evaluation.vio_bench import VioRun, fly_orbit
 from slot_companion.geometry import rotation_angle
 from slot_companion.localization.vio import VioParams, VisualInertialOdometry
 from slot_companion.perception.frames import Frame, Intrinsics
 
 CFG = load_config([])
 PARAMS = VioParams.from_config(CFG)
-
-
-def fly(**kw) -> VioRun:
-    return fly_orbit(CFG, **kw)
-
-
-def rot_err(R_true: np.ndarray, R_est: np.ndarray) -> np.ndarray:
-    """(N, 3) world-frame rotation errors log(R_true R_est^T) (rad)."""
-    import cv2
-
-    return np.array([cv2.Rodrigues(a @ b.T)[0].reshape(3) for a, b in zip(R_true, R_est)])
-
-
-def pose_nees(run: VioRun) -> np.ndarray:
-    """(N,) 6-dof NEES of [position, world rotation] against the truth."""
-    e = np.concatenate([run.p_true - run.p_est, rot_err(run.R_true, run.R_est)], axis=1)
-    idx = np.r_[0:3, 6:9]
-    return np.array([ei @ np.linalg.solve(P[np.ix_(idx, idx)], ei) for ei, P in zip(e, run.cov_15)])
-
-
-def _pos_std(run: VioRun) -> np.ndarray:
-    """(N,) largest position std (m) per frame."""
-    return np.sqrt(np.linalg.eigvalsh(run.cov_15[:, 0:3, 0:3])[:, -1])
 
 
 # ---------------------------------------------------------------------------------------- units
@@ -133,60 +107,3 @@ def test_imu_noise_defaults_are_the_sitl_airframes():
     for name in ("gyro_noise_density_rad_s_rthz", "gyro_bias_walk_rad_s2_rthz", "accel_noise_density_m_s2_rthz",
                  "accel_bias_walk_m_s3_rthz"):  # fmt: skip
         assert getattr(CFG.vio, name) == getattr(imu, name), name
-
-
-# ---------------------------------------------------------------------------------------- Show
-@pytest.fixture(scope="module")
-def orbit30():
-    return fly(seed=0, duration_s=30.0)
-
-
-@pytest.mark.slow
-def test_show_textured_orbit_30s_ate_within_1cm(orbit30):
-    """Issue 12 Show: 30 s textured orbit, ATE (SE(3)-aligned, as the VO's) <= 1 cm; never lost once tracking."""
-    run = orbit30
-    assert run.t_s[-1] - run.t_s[0] > 29.0
-    ate = ate_rmse(run.p_est, run.p_true)
-    assert ate <= 0.01, ate
-    assert ate_rmse(run.p_est, run.p_true, align=False) <= 0.02  # unaligned: yaw / position drift included
-    assert run.lost[5:].mean() == 0.0 and run.reset_counter[-1] == 0
-    assert run.vio.n_gated == 0
-    v_err = np.linalg.norm(run.v_true - run.v_est, axis=1)
-    assert np.sqrt(np.mean(v_err**2)) < 0.02  # m/s
-    R_err = [rotation_angle(a.T @ b) for a, b in zip(run.R_true, run.R_est)]
-    assert max(R_err) < 0.01  # rad
-
-
-def test_show_3s_without_features_bridged_and_reanchored_without_a_jump():
-    """Issue 12 Show: 3 s of blank frames mid-orbit: lost, IMU-only with growing covariance, drift <= 5 cm;
-    then re-anchored on features (reset counter + 1) without a step larger than the covariance allows."""
-    run = fly(seed=0, duration_s=15.0, blank_s=((10.0, 13.0),))
-    t = run.t_s - 1.5
-    i0, i1 = np.searchsorted(t, 10.0) - 1, np.searchsorted(t, 13.0)  # last frame before, first after
-    e = run.p_true - run.p_est
-    sd = _pos_std(run)
-    assert not run.lost[i0] and run.lost[i0 + 1 : i1].all()
-    assert not run.lost[i1 + 1 :].any()
-    drift = np.linalg.norm(e[i0 : i1 + 1] - e[i0], axis=1).max()
-    assert drift <= 0.05, drift
-    assert sd[i1 - 1] > 3 * sd[i0]  # the covariance grew on the IMU alone ...
-    assert np.all(np.abs(e[i1 - 1]) <= 3 * np.sqrt(np.diag(run.cov_15[i1 - 1])[:3]))  # ... and covers the error
-    assert run.reset_counter[i0] == 0 and run.reset_counter[i1] == 1 and run.reset_counter[-1] == 1
-    # no jump in the controlled state: per-frame estimate change minus the true motion, within 3 sigma
-    step = np.linalg.norm(np.diff(run.p_est, axis=0) - np.diff(run.p_true, axis=0), axis=1)
-    for k in range(i1 - 1, len(step)):
-        assert step[k] <= 3 * sd[k], (t[k + 1], step[k], sd[k])
-    assert step[i1 - 1] < 0.005  # the re-anchoring frame itself moves nothing
-
-
-@pytest.mark.slow
-def test_show_pose_nees_in_band_over_seeds():
-    """Issue 12 Show: 6-dof pose NEES (position, world rotation). Consistent: E = 6. Band: the mean over
-    seeds 0-2 in [2, 12] and < 5 % of the frames of any run above chi2_6(0.99) = 16.8."""
-    means = []
-    for seed in range(3):
-        run = fly(seed=seed, duration_s=12.0)
-        nees = pose_nees(run)
-        means.append(nees.mean())
-        assert (nees > 16.81).mean() < 0.05, (seed, nees.mean())
-    assert 2.0 <= np.mean(means) <= 12.0, means

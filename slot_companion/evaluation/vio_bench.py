@@ -4,9 +4,11 @@ The flight drives ``sitl.vehicle.SimVehicle`` directly (physics, PX4-like autopi
 still hover for ``hover_s`` (the VIO initializes from it), then the perception bench's orbit
 (:func:`~slot_companion.evaluation.perception_bench.orbit_pose`: ~1.6 m around the object at
 ~1.5 m altitude, ~0.3 m/s) as OFFBOARD trajectory setpoints, the gimbal tilted toward the object.
-IMU = the vehicle's own (``sitl/imu.py``, 250 Hz, seeded); frames rendered from the true camera
-pose by ``sitl.camera`` (seeded) at ``rate_hz``. Frames inside ``blank_s`` windows are replaced by
-a white image (2 DN noise, flat depth): no corners, as over a white floor. Truth only scores.
+IMU = the vehicle's own (``sitl/imu.py``, 250 Hz, seeded; optionally with turn-on biases drawn per
+seed); frames rendered from the true camera pose by ``sitl.camera`` (seeded) at ``rate_hz`` on
+average, each at an IMU sample time (at 30 Hz and 250 Hz: 32 / 36 ms apart). Frames inside
+``blank_s`` windows are replaced by a white image (2 DN noise, flat depth): no corners, as over a
+white floor. Truth only scores.
 """
 
 from __future__ import annotations
@@ -38,6 +40,10 @@ class VioRun:
     R_est: np.ndarray
     v_est: np.ndarray
     cov_15: np.ndarray  # (N, 15, 15) [p, v, theta, b_g, b_a]
+    bg_true: np.ndarray  # (N, 3) the IMU's gyro bias (rad/s)
+    ba_true: np.ndarray  # (N, 3) the IMU's accel bias (m/s^2)
+    bg_est: np.ndarray
+    ba_est: np.ndarray
     lost: np.ndarray  # (N,) bool
     reset_counter: np.ndarray  # (N,)
     frame_s: np.ndarray  # (N,) VIO time per frame: front end + update (s)
@@ -49,10 +55,12 @@ class VioRun:
 def fly_orbit(
     config: Config, seed: int = 0, duration_s: float = 30.0, rate_hz: float = 30.0, hover_s: float = 1.5,
     blank_s: tuple[tuple[float, float], ...] = (), params: VioParams | None = None, scenario: str = "textured",
+    turn_on_bias_std: tuple[float, float] | None = None,
 ) -> VioRun:  # fmt: skip
     """Fly the orbit for ``duration_s`` (s) after ``hover_s`` (s) of still hover, feeding the VIO
     (``params``, default from ``config``) the vehicle's IMU and frames at ``rate_hz`` (Hz).
-    ``blank_s``: (start, end) windows (s after the hover) of featureless frames."""
+    ``blank_s``: (start, end) windows (s after the hover) of featureless frames. ``turn_on_bias_std``:
+    (gyro rad/s, accel m/s^2) stds of the IMU's turn-on biases, drawn per seed (None: the SITL's, zero)."""
     from sitl.scenario import load_scenario  # evaluation only: the companion core never imports sitl
     from sitl.vehicle import SimVehicle
 
@@ -64,12 +72,17 @@ def fly_orbit(
     yaw0 = float(np.arctan2(R0[1, 0], R0[0, 0]))
     veh = SimVehicle(rng=np.random.default_rng(seed), start_pos_w_m=tuple(p0), start_yaw_rad=yaw0, in_air=True,
                      gimbal_angles_rad=[tilt0])  # fmt: skip
+    if turn_on_bias_std is not None:  # the IMU's turn-on biases, drawn per seed (the SITL's start at zero)
+        rng_bias = np.random.default_rng(seed + 3)
+        veh.imu.gyro_bias_rad_s = rng_bias.normal(0.0, turn_on_bias_std[0], 3)
+        veh.imu.accel_bias_m_s2 = rng_bias.normal(0.0, turn_on_bias_std[1], 3)
     vio = VisualInertialOdometry(params or VioParams.from_config(config), p0_w_m=p0, yaw0_rad=yaw0)
     dt_imu = veh.imu.period_s
     n_imu = int(round((hover_s + duration_s) / dt_imu))
-    frame_every = max(int(round(1.0 / (rate_hz * dt_imu))), 1)
+    n_frames = 0  # frame j is taken at the first IMU sample at or after j / rate_hz (mean rate = rate_hz)
     rng_blank = np.random.default_rng(seed + 2)
-    out = {k: [] for k in ("t", "p", "R", "v", "pe", "Re", "ve", "P", "lost", "rc", "fs", "fis")}
+    keys = ("t", "p", "R", "v", "pe", "Re", "ve", "P", "bg", "ba", "bge", "bae", "lost", "rc", "fs", "fis")
+    out = {k: [] for k in keys}
     imu_s = []
     imu_since_frame = 0.0
     offboard = False
@@ -94,8 +107,9 @@ def fly_orbit(
         vio.imu(s.t_s, s.gyro_rad_s, s.accel_m_s2)
         imu_s.append(time.perf_counter() - c0)
         imu_since_frame += imu_s[-1]
-        if k % frame_every:
+        if veh.t_s < (n_frames + 1) / rate_hz - 1e-9:
             continue
+        n_frames += 1
         t = veh.t_s
         R_b_c = gimbal_rotation(veh.gimbal_angles_rad, axes)
         R_w_c = veh.R_wb @ R_b_c
@@ -111,12 +125,14 @@ def fly_orbit(
         if est is None:
             continue
         for key, val in (("t", t), ("p", veh.pos_w_m), ("R", veh.R_wb), ("v", veh.vel_w_m_s), ("pe", est.p_w_m),
-                         ("Re", est.R_w_b), ("ve", est.v_w_m_s), ("P", est.cov_15), ("lost", est.lost),
+                         ("Re", est.R_w_b), ("ve", est.v_w_m_s), ("P", est.cov_15),
+                         ("bg", veh.imu.gyro_bias_rad_s), ("ba", veh.imu.accel_bias_m_s2), ("bge", est.gyro_bias_rad_s),
+                         ("bae", est.accel_bias_m_s2), ("lost", est.lost),
                          ("rc", est.reset_counter), ("fs", dt), ("fis", fis)):  # fmt: skip
             out[key].append(val)
     a = {k: np.asarray(v) for k, v in out.items()}
-    return VioRun(a["t"], a["p"], a["R"], a["v"], a["pe"], a["Re"], a["ve"], a["P"], a["lost"], a["rc"], a["fs"],
-                  a["fis"], np.asarray(imu_s), vio)  # fmt: skip
+    return VioRun(a["t"], a["p"], a["R"], a["v"], a["pe"], a["Re"], a["ve"], a["P"], a["bg"], a["ba"], a["bge"],
+                  a["bae"], a["lost"], a["rc"], a["fs"], a["fis"], np.asarray(imu_s), vio)  # fmt: skip
 
 
 def vio(config: Config, rng: np.random.Generator) -> dict:
