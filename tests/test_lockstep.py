@@ -145,12 +145,3 @@ def test_flying_on_the_visual_inertial_estimate_holds_where_vo_alone_resets():
     a, b = vio.metrics["vo"], vo.metrics["vo"]
     assert a["frames"] >= 110 and a["resets"] == 0 and a["lost_s"] <= 0.1 and a["ate_m"] <= 0.05, a
     assert b["resets"] >= 1 and b["ate_m"] >= 3 * a["ate_m"], b
-
-
-def test_search_finds_the_object_right_below_the_vehicle():
-    """The vehicle starts hovering right over the object: the search looks down before it sweeps.
-    Measured: acquired at 1.28 s (seed 0); without the look-down never within 8 s. Bound: 3 s."""
-    sc = dataclasses.replace(load_scenario("station"), vehicle_position_w_m=(0.1, 0.0, 0.0))
-    r = run_lockstep(load_config(), sc, 3.5, seed=0)
-    acq = r.metrics["acquired_at_s"]
-    assert acq is not None and acq <= 3.0, (acq, r.metrics["mode_share"])

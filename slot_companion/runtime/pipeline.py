@@ -30,10 +30,8 @@ One :meth:`Pipeline.step` (frames: world ENU, body FLU, quaternions w x y z):
    cycles, then a position hold). The view planner at ``runtime.view_planner_rate_hz`` on that path
    and the feature map -> view sequence c_k* (shifted by the elapsed time between planning calls).
    Object never seen (``search``) or lost (``lost``): hold the position where that began; the camera
-   looks at the predictor's constant-velocity extrapolation for ``LOST_LOOK_S`` (lost), then straight
-   down for ``SEARCH_DOWN_S`` (the ring of ground below the vehicle that the sweep's view misses), then
-   sweeps its azimuth at ``SEARCH_SWEEP_RAD_S`` at the elevation of a point on the ground ``d_mid``
-   away; the two views together cover the ground from below the vehicle out to the camera's range.
+   looks at the predictor's constant-velocity extrapolation for ``LOST_LOOK_S`` (lost), then sweeps
+   its azimuth at ``SEARCH_SWEEP_RAD_S`` at the elevation of a point on the ground ``d_mid`` away.
 6. SL-MPC (20) on path + views, or PAMPC (``runtime.low_level: pampc``) on the path + the predicted
    object (the look target while searching) -> attitude, body rates, thrust, gimbal; the supervisor
    turns that into a finite, bounded :class:`Setpoint` (fallbacks on failure).
@@ -71,10 +69,6 @@ __all__ = ["CycleInputs", "CycleOutputs", "PerceptionSnapshot", "Pipeline", "Set
 SEARCH_SWEEP_RAD_S = 0.4
 #: s, after losing the object the camera follows its extrapolated estimate this long before sweeping
 LOST_LOOK_S = 3.0
-#: s, the search looks straight down this long before its sweep (time for the gimbal and a few frames)
-SEARCH_DOWN_S = 1.5
-#: m, horizontal offset of the look-down target (along the sweep's start azimuth): straight down has no azimuth
-SEARCH_DOWN_OFFSET_M = 0.05
 #: m, height of the object's reference point assumed while searching (the SITL robot's centre)
 SEARCH_TARGET_Z_M = 0.1
 #: control periods of a fresh plan's next stages sent with it: the stream stays on the plan (time-shifted)
@@ -443,9 +437,8 @@ class Pipeline:
         if mode == "lost" and self._lost_target is not None:  # the sweep starts toward the extrapolated estimate
             az0 = math.atan2(self._lost_target[1] - hold[1], self._lost_target[0] - hold[0])
         look = t + np.arange(N + 1) * dt - t0 - (LOST_LOOK_S if mode == "lost" else 0.0)
-        az = az0 + SEARCH_SWEEP_RAD_S * np.maximum(look - SEARCH_DOWN_S, 0.0)
-        r = np.where((look >= 0.0) & (look < SEARCH_DOWN_S), SEARCH_DOWN_OFFSET_M, self.d_mid_m)
-        target = np.column_stack([hold[0] + r * np.cos(az), hold[1] + r * np.sin(az),
+        az = az0 + SEARCH_SWEEP_RAD_S * np.maximum(look, 0.0)
+        target = np.column_stack([hold[0] + self.d_mid_m * np.cos(az), hold[1] + self.d_mid_m * np.sin(az),
                                   np.full(N + 1, SEARCH_TARGET_Z_M)])  # fmt: skip
         if mode == "lost" and self._lost_target is not None:
             target[look <= 0.0] = self._lost_target
