@@ -76,21 +76,14 @@ def test_nan_state_and_bad_reference_fail_cleanly(mpc1):
     assert mpc1.solve(0.01, mpc1.model.hover_state(np.zeros(3)), path, views).status is PlanStatus.OK
 
 
-def test_infeasible_start_is_relaxed_and_said_not_silent(mpc1):
-    """Gimbal at 1.55 rad moving down at 2 rad/s: no admissible acceleration keeps it below 1.57 rad.
-    The step keeps the violation from growing instead (elastic bounds): usable, flagged NOT_CONVERGED,
-    inputs in their bounds, and the gimbal braked as hard as allowed."""
+def test_infeasible_start_is_failed_not_silent(mpc1):
+    """Gimbal at 1.55 rad moving down at 2 rad/s: no admissible acceleration keeps it below 1.57 rad."""
     mpc1.reset()
     x = mpc1.model.hover_state(np.zeros(3), 0.0, np.array([1.55]))
     x[14] = 2.0
-    n0 = mpc1.ocp.relaxed_steps
     res = mpc1.solve(0.0, x, np.zeros((mpc1.N + 1, 3)), np.tile(_view(0, -0.4), (mpc1.N, 1)))
-    assert res.status is PlanStatus.NOT_CONVERGED and "relaxed" in res.message
-    assert mpc1.ocp.relaxed_steps == n0 + 1
-    lo, hi = mpc1.ocp.u_bounds
-    assert np.all(res.u_pred >= lo - 1e-9) and np.all(res.u_pred <= hi + 1e-9)
-    assert res.u_pred[0, -1] == pytest.approx(lo[-1], rel=1e-3)  # full braking of the gimbal
-    _check_outputs(mpc1, res)
+    assert res.status is PlanStatus.FAILED and "infeasible" in res.message
+    assert np.all(np.isfinite(res.u0))
 
 
 def test_outputs_stay_finite_and_in_bounds_from_hard_states(mpc1):

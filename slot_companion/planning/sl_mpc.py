@@ -202,7 +202,6 @@ class WholeBodyOcp:
                 QP_OPTIONS[cfg.sl_mpc.qp_solver],
             )  # fmt: skip
         self.max_iter = 1 if self.mode == "rti" else cfg.sl_mpc.max_iter
-        self.relaxed_steps = 0  # QP steps solved with the elastic constraint bounds (a state beyond its bounds)
 
         # constraint bounds per stage k = 1..N: body rates, gimbal angles and rates, tilt margins <= 0
         b = self.bounds
@@ -286,7 +285,7 @@ class WholeBodyOcp:
         w = np.clip(U.ravel(), lbw, ubw)
         p = np.concatenate([x0, ref.ravel()])
         lam_a, lam_x = (self._lam_g, self._lam_x) if warm and self._lam_g is not None else (None, None)
-        converged, iterations, qp_status, relaxed = False, 0, "", False
+        converged, iterations, qp_status = False, 0, ""
         try:
             for iterations in range(1, self.max_iter + 1):
                 r, Jr, g, A = self._qp_data(w, p)
@@ -299,18 +298,6 @@ class WholeBodyOcp:
                 qp_stats = self.qpsol.stats()
                 qp_status = str(qp_stats.get("return_status", ""))
                 qp_status = DAQP_EXIT.get(qp_status, qp_status)
-                if not qp_stats.get("success", False) and np.any(g < self._lbg) | np.any(g > self._ubg):
-                    # The state already violates a bound the bounded inputs cannot restore by the next stage
-                    # (e.g. a body rate or tilt beyond its bound after a gust or a late state): keep each
-                    # violated constraint from getting worse instead of requiring it at once (elastic step).
-                    qp_args.update(lba=np.minimum(self._lbg - g, 0.0), uba=np.maximum(self._ubg - g, 0.0),
-                                   lam_a0=None, lam_x0=None)  # fmt: skip
-                    qp_args = {k: v for k, v in qp_args.items() if v is not None}
-                    sol = self.qpsol(**qp_args)
-                    qp_stats = self.qpsol.stats()
-                    qp_status = "relaxed: " + DAQP_EXIT.get(str(qp_stats.get("return_status", "")), "")
-                    self.relaxed_steps += 1
-                    relaxed = True
                 if not qp_stats.get("success", False):
                     self.reset()
                     return self._failed(f"QP step {iterations} failed: {qp_status}", t0)
@@ -330,9 +317,7 @@ class WholeBodyOcp:
             self.reset()
             return self._failed(f"non-finite solution (QP: {qp_status})", t0)
         status_text = f"{iterations} SQP iteration(s), QP: {qp_status}"
-        if relaxed:  # usable, but a state bound could not be met: said in the status
-            status = PlanStatus.NOT_CONVERGED
-        elif self.mode == "rti":
+        if self.mode == "rti":
             status = PlanStatus.OK
         else:
             status = PlanStatus.OK if converged else PlanStatus.NOT_CONVERGED
