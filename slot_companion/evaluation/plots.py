@@ -218,7 +218,9 @@ def _snapshot_sheet(rows: list[dict], label: str, path: Path) -> str | None:
     if n == 0:
         return None
     lines = [cv2.hconcat([cv2.imread(cols[0][i]), cv2.imread(cols[1][i])]) for i in range(n)]
-    cv2.imwrite(str(path), cv2.vconcat(lines))
+    sheet = cv2.vconcat(lines)
+    sheet = cv2.resize(sheet, (sheet.shape[1] // 2, sheet.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    cv2.imwrite(str(path), sheet, [cv2.IMWRITE_PNG_COMPRESSION, 9])
     return str(path)
 
 
