@@ -48,6 +48,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="timed fault KIND@T[+DURATION][:KEY=VALUE,...] on the simulated clock, e.g. link_drop@20+2 "
         "(repeatable; kinds and parameters in docs/sitl.md) [none]",
     )  # fmt: skip
+    p.add_argument(
+        "--signing-key-file", default=None, metavar="PATH",
+        help="MAVLink 2 signing: sign everything sent and accept only messages signed with this key (a file of "
+        "64 hex digits, readable by its owner only: the format of the companion's mavlink.signing_key_file) [off]",
+    )  # fmt: skip
     p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     return p
 
@@ -75,6 +80,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"slot-sitl: {msg}", file=sys.stderr)
             return 2
     from sitl.faults import FaultError, parse_fault_spec
+    from sitl.mavlink_server import SigningKeyError, load_signing_key
+
+    signing_key = None
+    if args.signing_key_file:
+        try:
+            signing_key = load_signing_key(args.signing_key_file)
+        except SigningKeyError as e:
+            print(f"slot-sitl: {e}", file=sys.stderr)
+            return 2
 
     try:
         faults = tuple(parse_fault_spec(spec) for spec in args.fault or [])
@@ -94,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         camera_port=args.camera_port,
         camera_unix_path=args.camera_unix,
         faults=faults,
+        signing_key=signing_key,
     )
     try:
         runner = SitlRunner(opts)
@@ -119,6 +134,13 @@ def main(argv: list[str] | None = None) -> int:
         status = runner.run(stop)
         v = runner.vehicle
         log.info("%s at t = %.2f s (%d frames, %d overruns)", status.value, v.t_s, runner.frames, runner.overruns)
+        c = runner.mavlink.stats.counts
+        log.info("MAVLink: %d messages handled, %d malformed, %d foreign datagrams", c["messages"], c["malformed"],
+                 c["foreign_datagrams"])  # fmt: skip
+        if runner.mavlink.signing is not None:
+            log.info("MAVLink signing: %d signed messages accepted; %d refused (unsigned %d, wrong key %d, replay %d)",
+                     c["signed_messages"], c["bad_signature"], c["signature_unsigned"], c["signature_wrong_key"],
+                     c["signature_replay"])  # fmt: skip
         return 0
     except Exception as e:  # an unexpected failure: one line for the operator, details with -v
         log.debug("run failed", exc_info=True)

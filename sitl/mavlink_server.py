@@ -32,8 +32,16 @@ only here. What it does:
   SITL's own sysid/compid, not sysid 0) and the remote has been silent for ``PEER_TIMEOUT_S`` (wall
   clock); then that address becomes the remote. A udpout endpoint's configured address may always take
   its link back, and a link whose remote went silent falls back to it. Everything else from a stranger
-  is dropped (``foreign_datagrams``). No MAVLink 2 signing (yet): when there is, only a correctly signed
-  message may move a link.
+  is dropped (``foreign_datagrams``). With signing, only a correctly signed message may move a link.
+- MAVLink 2 signing (optional, ``signing_key``: the 32-byte key; ``load_signing_key`` reads the companion's
+  key-file format, 64 hex digits in a file readable by its owner only): everything sent is signed (link id
+  0, one timestamp for all endpoints, 10 us units since 2015-01-01, following the wall clock and the newest
+  timestamp accepted). A received message must carry a valid signature (checked before its timestamp, so a
+  forged frame cannot advance a stream) with a timestamp newer than the last one accepted from its (link id,
+  system, component) stream, on any endpoint (a new stream at most ``SIGNING_NEW_STREAM_MAX_AGE_S`` behind
+  ours); unsigned messages are refused except RADIO_STATUS. Refusals are counted in ``stats``
+  (``bad_signature``, and ``signature_unsigned`` / ``signature_wrong_key`` / ``signature_replay``), accepted
+  signed messages in ``signed_messages``. The key itself is never logged.
 - Faults (``sitl.faults``, put in effect by the runner): ``set_faults(MavlinkFaults(...))`` takes endpoints
   down one or both ways, suppresses or corrupts messages; ``reboot_begin()`` / ``reboot_end()`` model a
   restart of the autopilot's MAVLink side (silent, then a new boot: time from 0, sequence from 0).
@@ -50,9 +58,13 @@ z = 0 on the ground plane), rotated to NED; GLOBAL_POSITION_INT places that orig
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import logging
 import math
+import os
 import socket
+import stat
 import struct
 import time
 from collections import Counter
@@ -74,6 +86,9 @@ EARTH_RADIUS_M = 6378137.0
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)  # deg, deg, m AMSL (PX4 SITL's default home)
 PX4_FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF  # 1.15.0 release, PX4 encoding
 PEER_TIMEOUT_S = 3.0  # s (wall clock) of silence after which another address may take a link over
+SIGNING_EPOCH_S = 1420070400.0  # 2015-01-01T00:00:00Z, the MAVLink signing timestamp origin
+SIGNING_UNITS_PER_S = 100_000  # the signing timestamp counts 10 us
+SIGNING_NEW_STREAM_MAX_AGE_S = 60.0  # s a new incoming stream may start behind our timestamp (pymavlink's rule)
 
 #: Default telemetry rates per endpoint (Hz), like PX4's onboard MAVLink mode.
 DEFAULT_RATES_HZ = {
@@ -173,14 +188,100 @@ def _text(s) -> str:
     return s.split("\x00", 1)[0]
 
 
+# ---------------------------------------------------------------- signing
+class SigningKeyError(ValueError):
+    """A signing key file that cannot be used; the message names the file and the reason, never the key."""
+
+
+def load_signing_key(path: str) -> bytes:
+    """The 32-byte key in the file ``path``: 64 hex digits (surrounding whitespace ignored), in a regular file
+    (not a symbolic link) with no group / other permission bits, the format of the companion's
+    ``mavlink.signing_key_file``. ``SigningKeyError`` otherwise."""
+    where = f"MAVLink signing key file {path}"
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        reason = "is a symbolic link; name the file itself" if os.path.islink(path) else exc.strerror
+        raise SigningKeyError(f"{where}: {reason}") from None
+    try:  # the checks are on the opened file, not on the name
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise SigningKeyError(f"{where}: not a regular file")
+        if st.st_mode & 0o077:
+            raise SigningKeyError(f"{where}: mode {stat.S_IMODE(st.st_mode):04o} lets group or others access it; "
+                                  f"it must be readable by its owner only (chmod 600)")  # fmt: skip
+        data = os.read(fd, 200)
+    except OSError as exc:
+        raise SigningKeyError(f"{where}: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    try:
+        key = bytes.fromhex(data.decode("ascii").strip())
+    except (UnicodeDecodeError, ValueError):
+        key = b""
+    if len(key) != 32:
+        raise SigningKeyError(f"{where}: must hold 64 hex digits (a 32-byte key)")
+    return key
+
+
+class Signing:
+    """The autopilot's signing state, one for all endpoints: the key, our timestamp (pymavlink's
+    ``MAVLinkSigning``, shared by every endpoint's sender) and the last timestamp accepted per incoming
+    (link id, system, component) stream."""
+
+    def __init__(self, key: bytes, wall_clock=time.time) -> None:
+        if len(key) != 32:
+            raise SigningKeyError("MAVLink signing key: must be 32 bytes")
+        self._key, self.wall_clock = bytes(key), wall_clock
+        self.state = mav.MAVLinkSigning()
+        self.state.secret_key, self.state.sign_outgoing, self.state.link_id = self._key, True, 0
+        self.state.timestamp = self._wall_timestamp()
+        self.stream_ts: dict[tuple[int, int, int], int] = {}
+
+    def __repr__(self) -> str:  # never the key
+        return f"Signing(timestamp={self.state.timestamp}, streams={len(self.stream_ts)})"
+
+    def _wall_timestamp(self) -> int:
+        return int((self.wall_clock() - SIGNING_EPOCH_S) * SIGNING_UNITS_PER_S)
+
+    def follow_clock(self) -> None:
+        """Our timestamp never falls behind the wall clock."""
+        self.state.timestamp = max(self.state.timestamp, self._wall_timestamp())
+
+    def new_boot(self) -> None:
+        """A restarted autopilot forgets the incoming streams (the key and our timestamp persist, as PX4's)."""
+        self.stream_ts.clear()
+        self.follow_clock()
+
+    def verdict(self, msg) -> str | None:
+        """None when ``msg`` passes; else ``unsigned``, ``wrong_key`` or ``replay``."""
+        buf = msg.get_msgbuf()
+        if buf[0] != mav.PROTOCOL_MARKER_V2 or not buf[2] & mav.MAVLINK_IFLAG_SIGNED:
+            return None if msg.get_type() == "RADIO_STATUS" else "unsigned"  # radios inject it unsigned
+        sig = hashlib.sha256(self._key + bytes(buf[:-6])).digest()[:6]
+        if not hmac.compare_digest(sig, bytes(buf[-6:])):
+            return "wrong_key"
+        timestamp = int.from_bytes(buf[-12:-6], "little")
+        stream = (buf[-13], buf[5], buf[6])
+        last = self.stream_ts.get(stream)
+        if last is None:
+            if timestamp + SIGNING_NEW_STREAM_MAX_AGE_S * SIGNING_UNITS_PER_S < self.state.timestamp:
+                return "replay"
+        elif timestamp <= last:
+            return "replay"
+        self.stream_ts[stream] = timestamp
+        self.state.timestamp = max(self.state.timestamp, timestamp)  # MAVLink: sign with the newest seen
+        return None
+
+
 # ---------------------------------------------------------------- endpoints
 class _Endpoint:
     """One UDP link with its own MAVLink parser, sequence numbers and message intervals.
 
     ``udpout:HOST:PORT`` sends to HOST:PORT (its home) from ``local_port`` (0 = any); ``udpin:HOST:PORT``
     binds HOST:PORT and has no remote until a peer writes. Who may become the remote (no stranger
-    redirects a link): see ``offer``. The SITL does not sign or check MAVLink 2 signatures; when it
-    does, only a correctly signed message may move a link.
+    redirects a link): see ``offer``. ``mav`` sends (signing, when on, is the server's shared state);
+    ``rx`` parses, with no key: signatures are checked by the server (``Signing.verdict``).
     """
 
     def __init__(self, spec: str, sysid: int, compid: int, local_port: int = 0) -> None:
@@ -202,7 +303,8 @@ class _Endpoint:
         self.peer_timeout_s = PEER_TIMEOUT_S
         self.sock.setblocking(False)
         self.mav = mav.MAVLink(self, srcSystem=sysid, srcComponent=compid)
-        self.mav.robust_parsing = True
+        self.rx = mav.MAVLink(None)
+        self.rx.robust_parsing = True
         self.interval_s = {mid: (1.0 / hz if hz > 0 else 0.0) for mid, hz in DEFAULT_RATES_HZ.items()}
         self.next_due_s: dict[int, float] = {}
         self.send_errors = 0
@@ -210,11 +312,14 @@ class _Endpoint:
         self.tx_enabled = True  # False (a fault): nothing is sent (pymavlink's sequence still counts on)
         self.rx_lost = self.tx_lost = 0  # datagrams lost to faults
 
-    def new_boot(self, sysid: int, compid: int) -> None:
+    def new_boot(self, sysid: int, compid: int, signing: Signing | None = None) -> None:
         """A restarted autopilot (``autopilot_reboot``): a fresh MAVLink state (sequence from 0, empty parser)
         and the default message intervals."""
         self.mav = mav.MAVLink(self, srcSystem=sysid, srcComponent=compid)
-        self.mav.robust_parsing = True
+        if signing is not None:
+            self.mav.signing = signing.state
+        self.rx = mav.MAVLink(None)
+        self.rx.robust_parsing = True
         self.interval_s = {mid: (1.0 / hz if hz > 0 else 0.0) for mid, hz in DEFAULT_RATES_HZ.items()}
         self.next_due_s = {}
 
@@ -276,11 +381,11 @@ class _Endpoint:
     def reset_parser(self) -> None:
         """Forget partial bytes: a MAVLink packet never spans UDP datagrams, so a stranger's truncated
         packet cannot swallow the next sender's bytes."""
-        m = self.mav
+        m = self.rx
         m.buf, m.buf_index, m.expected_length, m.have_prefix_error = bytearray(), 0, mav.HEADER_LEN_V1 + 2, False
 
     def pending_bytes(self) -> int:
-        return len(self.mav.buf) - self.mav.buf_index
+        return len(self.rx.buf) - self.rx.buf_index
 
     def close(self) -> None:
         self.sock.close()
@@ -360,7 +465,9 @@ class MavlinkServer:
         compid: int = 1,
         origin: tuple[float, float, float] = DEFAULT_ORIGIN,
         local_ports: Iterable[int] | None = None,
+        signing_key: bytes | None = None,
     ) -> None:
+        """``signing_key``: the 32-byte MAVLink 2 signing key (None = unsigned; see the module docstring)."""
         self.v = vehicle
         self.sysid, self.compid = int(sysid), int(compid)
         self.origin = origin
@@ -373,6 +480,10 @@ class MavlinkServer:
         except Exception:
             self.close()
             raise
+        self.signing = Signing(signing_key) if signing_key is not None else None
+        if self.signing is not None:
+            for ep in self.endpoints:
+                ep.mav.signing = self.signing.state
         self.stats = ServerStats()
         self.gimbal_control = GimbalControl()
         self.faults = MavlinkFaults()
@@ -443,8 +554,10 @@ class MavlinkServer:
         self.sysid = int(self.v.autopilot.params["MAV_SYS_ID"])
         self.gimbal_control = GimbalControl()
         self._events_sent = self.v.autopilot.event_count
+        if self.signing is not None:
+            self.signing.new_boot()
         for ep in self.endpoints:
-            ep.new_boot(self.sysid, self.compid)
+            ep.new_boot(self.sysid, self.compid, self.signing)
         self._update_links()
 
     # ------------------------------------------------------------------ loop
@@ -453,6 +566,8 @@ class MavlinkServer:
 
     def service(self) -> None:
         """Handle everything received, then send the telemetry that is due."""
+        if self.signing is not None:
+            self.signing.follow_clock()
         for ep in self.endpoints:
             for data, addr in ep.receive():
                 self._handle_bytes(ep, data, addr)
@@ -474,13 +589,14 @@ class MavlinkServer:
             ep.close()
 
     def _handle_bytes(self, ep: _Endpoint, data: bytes, addr: tuple[str, int] | None = None) -> None:
-        """Parse one datagram on its own. Messages claiming the SITL's own sysid/compid (or sysid 0) are
-        dropped; a datagram from an address other than the remote is handled only if the endpoint's
-        ``offer`` makes that address the remote (otherwise dropped as ``foreign_datagrams``)."""
+        """Parse one datagram on its own. With signing, messages not correctly signed are dropped (counted);
+        messages claiming the SITL's own sysid/compid (or sysid 0) are dropped; a datagram from an address
+        other than the remote is handled only if it held nothing else and the endpoint's ``offer`` makes that
+        address the remote (otherwise dropped as ``foreign_datagrams``)."""
         self.stats.bump("datagrams")
         ep.reset_parser()
         try:
-            parsed = ep.mav.parse_buffer(data) or []
+            parsed = ep.rx.parse_buffer(data) or []
         except Exception:  # pymavlink raises on some garbage even in robust mode
             parsed, clean = [], False
             self.stats.bump("malformed")
@@ -493,10 +609,18 @@ class MavlinkServer:
             if msg.get_type() == "BAD_DATA":
                 self.stats.bump("malformed")
                 clean = False
+                continue
+            verdict = self.signing.verdict(msg) if self.signing is not None else None
+            if verdict is not None:
+                self.stats.bump("bad_signature")
+                self.stats.bump(f"signature_{verdict}")
+                clean = False
             elif (msg.get_srcSystem(), msg.get_srcComponent()) == (self.sysid, self.compid) or not msg.get_srcSystem():
                 self.stats.bump("own_or_zero_id")  # a loop, or a second "us": never obeyed
                 clean = False
             else:
+                if self.signing is not None:
+                    self.stats.bump("signed_messages")
                 msgs.append(msg)
         ep.reset_parser()
         if addr is not None and addr != ep.remote:
@@ -1013,9 +1137,12 @@ __all__ = [
     "MODES",
     "MavlinkFaults",
     "MavlinkServer",
+    "Signing",
+    "SigningKeyError",
     "corrupt_message",
     "enu_to_ned",
     "flu_to_frd",
+    "load_signing_key",
     "param_decode",
     "param_encode",
     "quat_body_flu_to_frd",

@@ -11,8 +11,9 @@ duration is reached or ``stop_event`` is set; ``close()`` releases every socket 
 Ground-truth log: JSON Lines, one object per sample (``log_rate_hz``), world ENU / body FLU:
 ``{"t_s", "pos_w_m", "q_wb", "vel_w_m_s", "omega_b_rad_s", "gimbal_rad", "cam_pos_w_m", "R_w_c",
 "object_pos_w_m", "mode", "armed", "landed_state"}``; the first line is a header
-``{"header": {...}}`` naming the scenario, airframe, gimbal axes and seed. ``object_pos_w_m`` is
-null without a scenario.
+``{"header": {...}}`` naming the scenario, airframe, gimbal axes and seed (and ``"mavlink_signing": true``
+when MAVLink 2 signing is on, ``options.signing_key``; never the key). ``object_pos_w_m`` is null without a
+scenario.
 
 Faults (``sitl.faults``: the scenario's ``faults`` then ``options.faults``; none by default) are applied
 on the simulated clock, checked after every control step: a fault starts at the first step with
@@ -78,6 +79,7 @@ class RunnerOptions:
     camera_unix_path: str | None = None
     sysid: int = 1
     faults: tuple[Fault, ...] = ()  # timed faults (sitl.faults) added to the scenario's
+    signing_key: bytes | None = dataclasses.field(default=None, repr=False)  # MAVLink 2 signing (32 bytes); None = off
 
 
 class SitlRunner:
@@ -109,7 +111,8 @@ class SitlRunner:
         self.mavlink: MavlinkServer | None = None
         self._log = None
         try:
-            self.mavlink = MavlinkServer(self.vehicle, options.endpoints, sysid=options.sysid)
+            self.mavlink = MavlinkServer(self.vehicle, options.endpoints, sysid=options.sysid,
+                                         signing_key=options.signing_key)  # fmt: skip
             if self.scenario is not None and options.camera:
                 from sitl.camera_server import CameraServer
 
@@ -253,6 +256,8 @@ class SitlRunner:
             "seed": self.seed,
             "frames": "world ENU, body FLU, camera C (optical axis +x); q = (w, x, y, z)",
         }
+        if self.opt.signing_key is not None:
+            header["mavlink_signing"] = True  # (never the key)
         if self.faults:
             header["faults"] = [f.describe() for f in self.faults]
         self._log.write(json.dumps({"header": header}) + "\n")

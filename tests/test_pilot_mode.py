@@ -183,6 +183,7 @@ def test_a_vehicle_already_in_offboard_at_start_is_not_taken(tmp_path):
     try:
         pilot.arm_and_take_off(1.5)
         feeder.start()
+        pilot.pump(0.5)  # the other controller's stream is alive before OFFBOARD is asked (PX4 refuses it before)
         pilot.set_mode("OFFBOARD")
         comp = subprocess.Popen(
             [sys.executable, "-m", "slot_companion", "run", "--start-mode", "pilot", "--url",

@@ -50,6 +50,7 @@ class _Sequencer:
         self.d, self.cfg = d, d.cfg
         self.gimbal_taken_t: float | None = None
         self.home_w_m: np.ndarray | None = None
+        self._rates_for_reboots = 0  # telemetry.reboots when the telemetry rates were last asked for
 
     # ------------------------------------------------------------------ connect and configure
     async def connect(self):
@@ -59,7 +60,21 @@ class _Sequencer:
         d.mark("autopilot", system_id=ap.system_id, component_id=ap.component_id, mode=ap.mode, armed=ap.armed)
         d.notifier.notify("READY=1")
         d.set_phase("configuring")
-        rate = cfg.runtime.control_rate_hz
+        await self.request_telemetry_rates()
+        await d.read_params()
+        await self.discover_gimbal()
+        await d.wait_for(lambda: d.telemetry.vehicle_state() is not None, d.mission.state_timeout_s,
+                         "vehicle state (LOCAL_POSITION_NED + ATTITUDE_QUATERNION + GIMBAL_DEVICE_ATTITUDE_STATUS)")
+        return d.link.autopilot
+
+    async def request_telemetry_rates(self) -> None:
+        """SET_MESSAGE_INTERVAL for the telemetry the companion flies on (``LinkError`` if the state messages
+        are refused; the others are logged). Asked at connect and again after an autopilot reboot, which
+        brings back the autopilot's default rates (PX4's: HEARTBEAT 1 Hz, so a mode change would be seen
+        up to 1 s late)."""
+        d = self.d
+        self._rates_for_reboots = d.telemetry.reboots
+        rate = self.cfg.runtime.control_rate_hz
         for msg_id, hz, needed in (
             (mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, rate, True),
             (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate, True),
@@ -74,11 +89,18 @@ class _Sequencer:
                 if needed:
                     raise
                 d.mark("telemetry_rate_refused", message=str(exc))
-        await d.read_params()
-        await self.discover_gimbal()
-        await d.wait_for(lambda: d.telemetry.vehicle_state() is not None, d.mission.state_timeout_s,
-                         "vehicle state (LOCAL_POSITION_NED + ATTITUDE_QUATERNION + GIMBAL_DEVICE_ATTITUDE_STATUS)")
-        return d.link.autopilot
+
+    async def after_reboot(self) -> None:
+        """Once the autopilot is back after a reboot the companion has not handled yet: ask for its telemetry
+        rates again (once per reboot; never raises)."""
+        d = self.d
+        if d.telemetry.reboots == self._rates_for_reboots or d.link.autopilot_age_s() > 1.0:
+            return
+        try:
+            await self.request_telemetry_rates()
+            d.mark("telemetry_rates_restored", reboots=d.telemetry.reboots)
+        except LinkError as exc:
+            d.mark("telemetry_rates_not_restored", message=str(exc))
 
     async def discover_gimbal(self) -> None:
         """MAV_CMD_REQUEST_MESSAGE GIMBAL_MANAGER_INFORMATION; a clear error when no manager answers."""
@@ -193,6 +215,7 @@ class PilotSequencer(_Sequencer):
         handovers = 0
         while True:
             d.check_stop()
+            await self.after_reboot()
             ap = d.link.autopilot
             if d.link.autopilot_age_s() > self.cfg.failsafe.heartbeat_timeout_s:
                 if d.streamer.streaming:
@@ -240,7 +263,7 @@ class PilotSequencer(_Sequencer):
                 d.stop_streaming()
             elif d.streamer.state == "track":
                 d.streamer.set_state("hold")
-            await self.release_gimbal()
+            # logged when decided and acted on (the gimbal's release may wait up to 1 s for an ACK)
             if dec.action is Action.PREEMPTED:
                 d.mark("preempted", reason=dec.reason, handover=handovers)
             elif dec.action is Action.LINK_LOST:
@@ -250,6 +273,7 @@ class PilotSequencer(_Sequencer):
                 log.warning("failsafe: %s; holding until the pilot takes the vehicle", dec.reason)
                 d.set_phase("failsafe_hold")
                 wait_for_new_handover = True
+            await self.release_gimbal()
 
     async def safe_end(self) -> None:
         """Stop commanding: the autopilot holds on its own (or the pilot flies). Never a mode, never LAND."""

@@ -4,7 +4,8 @@ States:
 - ``off``: nothing is sent (on the ground, link lost, stopped).
 - ``hold``: SET_POSITION_TARGET_LOCAL_NED at the current pose (position + yaw). Outside OFFBOARD the pose
   follows the vehicle (PX4 ignores these setpoints there, and their stream lets the pilot select OFFBOARD);
-  in OFFBOARD it is frozen, so the autopilot holds there on its own estimate.
+  in OFFBOARD it is frozen where the hold began (the pose at the first hold after tracking, or after the
+  mode became OFFBOARD), so the autopilot holds there on its own estimate; never a pose from before.
 - ``track``: the newest planner output as SET_ATTITUDE_TARGET (type_mask 7 or 128) and, while the
   companion owns the gimbal, GIMBAL_MANAGER_SET_PITCHYAW. Only fresh output goes on the wire: the newest
   cycle's setpoint, or the same plan's next stages once their time has come (a late cycle); a stage stays
@@ -65,6 +66,8 @@ class SetpointStreamer:
             self._last_send = None
         if state == "track" and self.state != "track":
             self.plan, self.encoded_t = None, -math.inf  # never a setpoint planned before this handover
+        if state != self.state:
+            self.hold = None  # a hold after this change is made at the pose of its first send
         self.state = state
 
     @property
@@ -177,6 +180,7 @@ class SetpointStreamer:
                 gim.pitch, gim.yaw, gim.pitch_rate, gim.yaw_rate))  # fmt: skip
         self.sent_thrust = att.thrust
         self.last_track_t = self.clock()
+        self.hold = None  # the vehicle moved on: a hold after this (a stale plan) holds where it is then
         self._count_send(key)
 
     def _t_ms(self) -> int:

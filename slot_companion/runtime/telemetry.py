@@ -8,6 +8,10 @@
 - EXTENDED_SYS_STATE's landed state; HOME_POSITION's local position and altitude; STATUSTEXT.
 - An autopilot reboot shows as ``time_boot_ms`` going back by more than ``REBOOT_STEP_S``
   (``reboots`` counts them; the sequencer re-reads the autopilot's parameters then).
+- Values no vehicle can have are refused like non-finite ones (counted in ``rejected``; the last good
+  sample stays, and ages): a position beyond ``MAX_ABS_POSITION_M`` from the local origin, a speed above
+  ``MAX_SPEED_M_S``, a body rate above ``MAX_RATE_RAD_S`` (a corrupted or absurd message must not become the
+  vehicle state: it would move the hold setpoints, trip the geofence or seed the MPC).
 
 :func:`predict_state` carries a state forward by its age plus the expected solve time before it seeds
 the MPC (constant velocity and body rates). Frames: world ENU, body FLU (NED/FRD only in ``mavlink``).
@@ -24,12 +28,21 @@ from pymavlink.dialects.v20 import common as mav
 
 from ..geometry import quat_from_axis_angle, quat_mul, quat_normalize, quat_to_rot
 from ..mavlink import convert
+from ..mavlink.position_target import MAX_ABS_POSITION_M
 from .pipeline import VehicleState
 
 TELEMETRY = ("HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "GIMBAL_DEVICE_ATTITUDE_STATUS",
              "GIMBAL_MANAGER_STATUS", "EXTENDED_SYS_STATE", "HOME_POSITION", "STATUSTEXT")  # fmt: skip
 REBOOT_STEP_S = 1.0  # s, time_boot_ms going back by more than this is a reboot
 MAX_PREDICT_S = 0.1  # s, a state is never predicted further than this (an older one is stale anyway)
+MAX_SPEED_M_S = 100.0  # m/s, a faster velocity in telemetry is corrupt [chosen: 3x a racing quadrotor]
+MAX_RATE_RAD_S = 40.0  # rad/s, a faster body rate is corrupt [chosen: above a 2000 deg/s gyro's range]
+
+
+def _plausible(name: str, values: np.ndarray, bound: float, unit: str) -> np.ndarray:
+    if float(np.max(np.abs(values))) > bound:
+        raise convert.TelemetryRejected(f"{name} beyond {bound:g} {unit}: {np.asarray(values).tolist()}")
+    return values
 
 
 def autopilot_time_to_local(link, t_autopilot_s: float, arrival_s: float, max_early_s: float) -> float:
@@ -92,9 +105,12 @@ class Telemetry:
         try:
             if name == "LOCAL_POSITION_NED":
                 p, v = convert.local_position_ned(msg)
+                _plausible("LOCAL_POSITION_NED position", p, MAX_ABS_POSITION_M, "m")
+                _plausible("LOCAL_POSITION_NED velocity", v, MAX_SPEED_M_S, "m/s")
                 self.pos = (self._stamp(msg.time_boot_ms, now), now, p, v)
             elif name == "ATTITUDE_QUATERNION":
                 q, w = convert.attitude_quaternion(msg)
+                _plausible("ATTITUDE_QUATERNION rates", w, MAX_RATE_RAD_S, "rad/s")
                 self.att = (self._stamp(msg.time_boot_ms, now), now, q, w)
             elif name == "GIMBAL_DEVICE_ATTITUDE_STATUS":
                 q_wb = self.att[2] if self.att is not None else None
@@ -105,7 +121,9 @@ class Telemetry:
             elif name == "EXTENDED_SYS_STATE":
                 self.landed_state = int(msg.landed_state)
             elif name == "HOME_POSITION":
-                self.home_w_m, self.home_amsl_m = convert.home_position(msg)
+                home, amsl = convert.home_position(msg)
+                _plausible("HOME_POSITION local position", home, MAX_ABS_POSITION_M, "m")
+                self.home_w_m, self.home_amsl_m = home, amsl
             elif name == "STATUSTEXT":
                 text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else str(msg.text)
                 self.status_texts.append(text.split("\x00", 1)[0])
