@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from slot_companion.config import load_config
+from slot_companion.evaluation.calibrate import chi2_mean_band, flight_envelope_views
 from slot_companion.geometry import rot_y, rot_z
 from slot_companion.perception.frames import Frame, Intrinsics
 from slot_companion.perception.object_detector import ArucoObjectDetector, ObjectPerception
@@ -17,21 +18,6 @@ ROOT = Path(__file__).resolve().parents[1]
 #: the measured SITL noise of each detector (the defaults are chosen, not measured:
 #: see docs/design/perception-and-vo.md)
 SENSOR = {"aruco": ROOT / "config/sensor_sitl.yaml", "colour": ROOT / "config/sensor_sitl_colour.yaml"}
-
-
-def _views(n: int, rng: np.random.Generator):
-    """n camera poses (range_m, unit vector object -> camera, R_w_c): object at 1-4 m, anywhere in the
-    image, camera 0.8-2.5 m above the ground (the flight envelope)."""
-    out = []
-    while len(out) < n:
-        r, alt = rng.uniform(1.0, 4.0), rng.uniform(0.8, 2.5)
-        if alt - 0.1 >= r:
-            continue
-        el, az = math.asin((alt - 0.1) / r), rng.uniform(-math.pi, math.pi)
-        d = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-        du, dv = rng.uniform(-0.45, 0.45), rng.uniform(-0.32, 0.32)  # object off the optical axis
-        out.append((r, d, rot_z(az + math.pi) @ rot_y(el) @ rot_z(du) @ rot_y(dv)))
-    return out
 
 
 def _measure(detector: str, n: int, seed: int):
@@ -46,7 +32,7 @@ def _measure(detector: str, n: int, seed: int):
     intr = Intrinsics.from_config(cfg.camera)
     p_t = sc.robot.position_w_m(0.0)
     rows, misses = [], 0
-    for r, d, R in _views(n, np.random.default_rng(seed + 1000)):
+    for r, d, R in flight_envelope_views(n, np.random.default_rng(seed + 1000)):
         p_c = p_t + r * d
         rgb, depth = cam.render(p_c, R, 0.0)
         perc.detector.reset()  # independent views: no search window carried over
@@ -56,15 +42,6 @@ def _measure(detector: str, n: int, seed: int):
             continue
         rows.append((R.T @ (p_t - p_c), m.z_c_m, m.V_c_m2))
     return rows, misses
-
-
-def _chi2_mean_band(dof_total: int, n: int, p: float = 0.95) -> tuple[float, float]:
-    """Two-sided band of (chi-square with dof_total) / n (Wilson-Hilferty, accurate at large dof)."""
-    z = {0.95: 1.959964, 0.999: 3.290527}[p]
-    k = dof_total
-    lo = k * (1 - 2 / (9 * k) - z * math.sqrt(2 / (9 * k))) ** 3
-    hi = k * (1 - 2 / (9 * k) + z * math.sqrt(2 / (9 * k))) ** 3
-    return lo / n, hi / n
 
 
 @pytest.mark.parametrize("detector", ["aruco", "colour"])
@@ -126,7 +103,7 @@ def test_measurement_error_is_consistent_with_V_nees(detector):
     assert n >= (0.8 if detector == "aruco" else 0.98) * 900  # ArUco misses far grazing views
     rng_m = np.array([np.linalg.norm(zt) for zt, _, _ in rows])
     nees = np.array([(z - zt) @ np.linalg.solve(V, z - zt) for zt, z, V in rows])
-    lo, hi = _chi2_mean_band(3 * n, n)
+    lo, hi = chi2_mean_band(3, n)
     assert lo <= nees.mean() <= hi, (nees.mean(), lo, hi)
     for r0 in (1.0, 2.0, 3.0):
         sel = (rng_m >= r0) & (rng_m < r0 + 1.0)
