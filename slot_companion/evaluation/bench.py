@@ -18,6 +18,7 @@ from ..config import Config
 #: entry name -> "module:function"
 ENTRIES: dict[str, str] = {
     "sitl_camera": "slot_companion.evaluation.sitl_bench:camera",
+    "sitl_camera_lab": "slot_companion.evaluation.sitl_bench:camera_lab",
     "sitl_physics": "slot_companion.evaluation.sitl_bench:physics",
     "ot_mpc": "slot_companion.evaluation.planner_bench:ot_mpc",
     "sl_mpc": "slot_companion.evaluation.planner_bench:sl_mpc",

@@ -1,10 +1,11 @@
-"""Benchmarks of the bundled SITL (``slot-companion bench --only sitl_camera`` / ``--only sitl_physics``).
+"""Benchmarks of the bundled SITL (``bench --only sitl_camera`` / ``sitl_camera_lab`` / ``sitl_physics``).
 
 ``physics``: real-time factor of the in-process vehicle (physics + autopilot + gimbal), no camera.
 
 ``camera``: render rate of ``sitl.camera.Camera.render`` (noisy RGB8 + uint16 depth, ground + the
 moving object) at the configured intrinsics, on the ``ellipse`` scenario's world, from a camera
 circling the object at 1.6 m and 1.5 m altitude and looking at it (so the object is always drawn).
+``camera_lab``: the same in ``lab_ellipse`` (walls, boxes, the L515-like errors with motion blur).
 """
 
 from __future__ import annotations
@@ -17,8 +18,8 @@ import numpy as np
 from ..config import Config
 
 
-def camera(config: Config, rng: np.random.Generator) -> dict:
-    """Median / p99 time per rendered frame and the frame rate it gives (target >= 200 frames/s)."""
+def _render_rate(config: Config, rng: np.random.Generator, scenario: str, turn_rad_s: float,
+                 with_errors: bool) -> dict:  # fmt: skip
     from sitl.camera import Camera, CameraSpec
     from sitl.rotations import euler_zyx
     from sitl.scenario import load_scenario
@@ -27,23 +28,23 @@ def camera(config: Config, rng: np.random.Generator) -> dict:
 
     keys = ("width_px", "height_px", "fx_px", "fy_px", "cx_px", "cy_px", "depth_min_m", "depth_max_m", "rate_hz")
     spec = CameraSpec(**{k: getattr(config.camera, k) for k in keys})
-    sc = load_scenario("ellipse")
+    sc = load_scenario(scenario)
     t0 = time.perf_counter()
     world = sc.world()
     build_s = time.perf_counter() - t0
-    cam = Camera(spec, world, [sc.robot], rng)
+    cam = sc.make_camera(rng) if with_errors else Camera(spec, world, [sc.robot], rng)
     samples = []
     n_warm, n = 20, 400
     for k in range(n_warm + n):
         t_s = 10.0 + k / spec.rate_hz
         o = sc.robot.position_w_m(t_s)
-        a = 0.05 * k
+        a = turn_rad_s * t_s
         p = o + np.array([1.6 * math.cos(a), 1.6 * math.sin(a), 0.0])
         p[2] = 1.5
         d = o - p
         R = euler_zyx(0.0, math.atan2(-d[2], math.hypot(d[0], d[1])), math.atan2(d[1], d[0]))
         t1 = time.perf_counter()
-        cam.render(p, R, t_s)
+        cam.render(p, R, t_s)  # the turn rate (motion blur) is estimated from the previous frame
         if k >= n_warm:
             samples.append(time.perf_counter() - t1)
     out = timing_summary(samples)
@@ -51,6 +52,17 @@ def camera(config: Config, rng: np.random.Generator) -> dict:
     out["resolution"] = f"{spec.width_px}x{spec.height_px}"
     out["world_build_s"] = round(build_s, 3)
     return out
+
+
+def camera(config: Config, rng: np.random.Generator) -> dict:
+    """Median / p99 time per rendered frame and the frame rate it gives (target >= 200 frames/s)."""
+    return _render_rate(config, rng, "ellipse", 1.5, with_errors=False)
+
+
+def camera_lab(config: Config, rng: np.random.Generator) -> dict:
+    """The same in the lab world (walls, boxes) with its L515-like errors, blur included, the camera
+    turning at 0.5 rad/s around the object (target >= 200 frames/s)."""
+    return _render_rate(config, rng, "lab_ellipse", 0.5, with_errors=True)
 
 
 def physics(config: Config, rng: np.random.Generator) -> dict:
