@@ -145,3 +145,16 @@ def test_sweep_on_a_dask_local_cluster_gives_the_local_pool_rows():
         r.pop("wall_s")
     assert remote == local
     assert local[0]["mean_trace_P"] != local[1]["mean_trace_P"]  # the swept parameter acts
+
+
+def test_a_cell_that_raises_gives_an_error_row_not_a_traceback(monkeypatch):
+    from slot_companion.evaluation import lockstep
+
+    def boom(*a, **k):
+        raise RuntimeError("solver exploded")
+
+    monkeypatch.setattr(lockstep, "run_lockstep", boom)
+    row = ex.run_cell(ex.Job(ex.Cell("station", "naive", "pampc", duration_s=0.5, label="station")))
+    assert row["exit_status"] == "error" and row["failed"] and "solver exploded" in row["message"]
+    (agg,) = ex.aggregate([row])
+    assert agg["failed"] and agg["mean_trace_P"] is None

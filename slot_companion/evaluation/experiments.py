@@ -165,6 +165,16 @@ def row_from_result(cell: Cell, result) -> dict:
     }  # fmt: skip
 
 
+def error_row(cell: Cell, message: str) -> dict:
+    """The row of a cell whose flight raised: exit status ``error``, Failed, no figures."""
+    row = {"label": cell.label, "scenario": cell.scenario, "high": cell.high, "low": cell.low, "seed": cell.seed,
+           "seeds": 1, "state_source": cell.state_source, "objective": None, "w_p": None, "sets": list(cell.sets),
+           "duration_s": cell.duration_s, "exit_status": "error", "message": message,
+           "failed": True, "failed_reason": f"flight ended: error ({message[:120]})"}  # fmt: skip
+    row.update({k: None for k in NUMERIC})
+    return row
+
+
 def run_cell(job: Job) -> dict:
     """Fly ``job.cell`` in lockstep in this process; its row (and its files when ``job.out_dir``)."""
     from . import artifacts
@@ -178,6 +188,10 @@ def run_cell(job: Job) -> dict:
     try:
         result = run_lockstep(config, cell.scenario, cell.duration_s, seed=cell.seed, log_path=job.log,
                               max_wall_s=job.max_wall_s, on_frame=recorder if recorder.active else None)  # fmt: skip
+    except OSError:
+        raise  # an unwritable log or output: the command reports it
+    except Exception as exc:  # a bug in one cell must not lose the others' rows: an error row, said
+        return error_row(cell, f"{type(exc).__name__}: {exc}")
     finally:
         recorder.close()
     row = row_from_result(cell, result)

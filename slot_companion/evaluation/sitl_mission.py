@@ -248,8 +248,8 @@ def _plot(log_path, gt_path, config) -> str | None:
         track = load_flight(log_path, gt_path)
         oc = config.ot_mpc
         return fig_flight(track, Path(log_path).with_suffix(".png"), (oc.d_min_m, oc.d_max_m))
-    except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
-        logging.getLogger(__name__).warning("no flight plot: %s", exc)
+    except Exception as exc:  # noqa: BLE001 - a figure must never cost the mission its summary
+        logging.getLogger(__name__).warning("no flight plot: %s: %s", type(exc).__name__, exc)
         return None
 
 
