@@ -135,8 +135,10 @@ def main(argv: list[str] | None = None) -> int:
         v = runner.vehicle
         log.info("%s at t = %.2f s (%d frames, %d overruns)", status.value, v.t_s, runner.frames, runner.overruns)
         c = runner.mavlink.stats.counts
-        log.info("MAVLink: %d messages handled, %d malformed, %d foreign datagrams", c["messages"], c["malformed"],
-                 c["foreign_datagrams"])  # fmt: skip
+        log.info("MAVLink: %d messages handled, %d malformed, %d foreign datagrams; refused: %d bad values, "
+                 "%d not for us, %d own or zero id, %d unsupported setpoints", c["messages"], c["malformed"],
+                 c["foreign_datagrams"], c["bad_values"], c["not_for_us"], c["own_or_zero_id"],
+                 c["unsupported_setpoints"])  # fmt: skip
         if runner.mavlink.signing is not None:
             log.info("MAVLink signing: %d signed messages accepted; %d refused (unsigned %d, wrong key %d, replay %d)",
                      c["signed_messages"], c["bad_signature"], c["signature_unsigned"], c["signature_wrong_key"],
