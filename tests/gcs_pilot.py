@@ -1,4 +1,5 @@
-"""A scripted pilot on the SITL's ground-station port (pymavlink, system 255): arm, take off, select modes.
+"""A scripted pilot on the SITL's ground-station port (pymavlink, system 255): arm, take off, select modes;
+and :func:`read_tlog`, the companion's telemetry log as records.
 
 Blocking calls with timeouts, for end-to-end tests that run the companion as a separate process.
 """
@@ -10,8 +11,23 @@ import time
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
+OURS = (1, 191)  # the companion's mavlink.system_id, component_id
 PX4_MAIN = {"POSCTL": 3, "OFFBOARD": 6, "AUTO": 4}
 PX4_AUTO_SUB = {"LOITER": 3, "LAND": 6}
+
+
+def read_tlog(path) -> list[tuple[float, str, object]]:
+    """(wall s, 'out' | 'in', message) of every record of a .tlog (signed frames parse without the key)."""
+    log = mavutil.mavlink_connection(str(path), dialect="common")
+    out = []
+    while True:
+        m = log.recv_match()
+        if m is None:
+            return out
+        if m.get_type() == "BAD_DATA":
+            continue
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        out.append((m._timestamp, "out" if src == OURS else "in", m))
 
 
 class Pilot:

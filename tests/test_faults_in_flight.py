@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from gcs_pilot import read_tlog
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
@@ -46,7 +47,6 @@ from slot_companion.planning.result import PlanResult, PlanStatus
 from slot_companion.runtime.flight_log import read_flight_log
 from slot_companion.runtime.mission import Mission
 
-OURS = (1, 191)  # mavlink.system_id, component_id
 AUTOPILOT = (1, 1)
 #: m: outside a landing the vehicle's centre (0.1 m up at rest) stays above this. (Not failsafe.min_altitude_m: after
 #: a link drop the autopilot flies the last attitude setpoint it got for COM_OF_LOSS_T, 1 s, which took the vehicle
@@ -142,20 +142,6 @@ def assert_never_near_ground(samples: list[dict], after_s: float, before_s: floa
 
 
 # ------------------------------------------------------------------------------------------ the tlog
-def read_tlog(path: Path) -> list[tuple[float, str, object]]:
-    """(wall s, 'out' | 'in', message) of every record of a .tlog (signed frames parse without the key)."""
-    log = mavutil.mavlink_connection(str(path), dialect="common")
-    out = []
-    while True:
-        m = log.recv_match()
-        if m is None:
-            return out
-        if m.get_type() == "BAD_DATA":
-            continue
-        src = (m.get_srcSystem(), m.get_srcComponent())
-        out.append((m._timestamp, "out" if src == OURS else "in", m))
-
-
 class SimTime:
     """Wall time of a tlog record -> SITL sim time, from the autopilot's time stamps as they arrived
     (``time_boot_ms`` of LOCAL_POSITION_NED; a reboot restarts it, ``boots`` gives the sim times of the new

@@ -22,29 +22,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from gcs_pilot import Pilot
-from pymavlink import mavutil
+from gcs_pilot import Pilot, read_tlog
 from pymavlink.dialects.v20 import common as mav
 
 from slot_companion.config import load_config
 from slot_companion.evaluation.sitl_mission import _in_image, free_port, start_sitl, stop_sitl
 
 FORBIDDEN = {mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_CMD_NAV_LAND, mav.MAV_CMD_DO_SET_MODE}
-OURS = (1, 191)  # mavlink.system_id, component_id
-
-
-def _tlog(path: Path) -> list:
-    """(t_s wall, direction 'out'|'in', message) of every record of a .tlog."""
-    log = mavutil.mavlink_connection(str(path), dialect="common")
-    out = []
-    while True:
-        m = log.recv_match()
-        if m is None:
-            return out
-        if m.get_type() == "BAD_DATA":
-            continue
-        src = (m.get_srcSystem(), m.get_srcComponent())
-        out.append((m._timestamp, "out" if src == OURS else "in", m))
 
 
 def _mode(hb) -> str:
@@ -104,7 +88,7 @@ def test_the_pilot_hands_over_takes_back_and_the_service_stops(tmp_path):
 
     tlogs = sorted(tmp_path.glob("flight-*.tlog"))
     assert len(tlogs) == 1
-    recs = _tlog(tlogs[0])
+    recs = read_tlog(tlogs[0])
     sent = [(t, m) for t, d, m in recs if d == "out"]
     # 1. never a command that flies the vehicle or changes its mode
     commands = [m for _, m in sent if m.get_type() in ("COMMAND_LONG", "COMMAND_INT")]
@@ -209,7 +193,7 @@ def test_a_vehicle_already_in_offboard_at_start_is_not_taken(tmp_path):
         thread.join(5.0)
         runner.close()
     assert comp.returncode == 0, out
-    recs = _tlog(sorted(tmp_path.glob("flight-*.tlog"))[0])
+    recs = read_tlog(sorted(tmp_path.glob("flight-*.tlog"))[0])
     hbs = [(t, _mode(m)) for t, d, m in recs if d == "in" and m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
     t_pos = next(t for t, mode in hbs if mode == "POSCTL")
     t_handover = next(t for t, mode in hbs if mode == "OFFBOARD" and t > t_pos)

@@ -8,7 +8,6 @@ the Agg backend (files only, no screen).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -61,29 +60,27 @@ def load_flight(log_path: str | Path, ground_truth: str | Path | None = None) ->
     Times are the flight log's (s since the daemon started); the ground truth is on the SITL's clock,
     aligned by its first OFFBOARD sample to the first tracking cycle. Lines that do not parse are skipped.
     """
+    from ..runtime.flight_log import read_flight_log
+
     t, veh, obj_est, tr_p, cyc, events = [], [], [], [], [], []
     first_track = None
-    with open(log_path) as f:
-        for line in f:
-            try:
-                r = json.loads(line)
-            except ValueError:
-                continue
-            kind = r.get("kind")
-            if kind == "event":
-                events.append((float(r.get("t_s") or 0.0), str(r.get("event"))))
-            if kind != "cycle" or "status" not in r:
-                continue
-            st = r["status"] or {}
-            nav = st.get("nav") or {}
-            o = st.get("object") or {}
-            t.append(float(r["t_s"]))
-            veh.append(_nan3(nav.get("p_w_m")))
-            obj_est.append(_nan3(o.get("p_w_m")))
-            tr_p.append(np.nan if o.get("tr_p_m2") is None else float(o["tr_p_m2"]))
-            cyc.append(float(r.get("cycle_ms") or np.nan))
-            if first_track is None and st.get("mode") == "track":
-                first_track = float(r["t_s"])
+    _, records = read_flight_log(log_path)
+    for r in records:
+        kind = r.get("kind")
+        if kind == "event":
+            events.append((float(r.get("t_s") or 0.0), str(r.get("event"))))
+        if kind != "cycle" or "status" not in r:
+            continue
+        st = r["status"] or {}
+        nav = st.get("nav") or {}
+        o = st.get("object") or {}
+        t.append(float(r["t_s"]))
+        veh.append(_nan3(nav.get("p_w_m")))
+        obj_est.append(_nan3(o.get("p_w_m")))
+        tr_p.append(np.nan if o.get("tr_p_m2") is None else float(o["tr_p_m2"]))
+        cyc.append(float(r.get("cycle_ms") or np.nan))
+        if first_track is None and st.get("mode") == "track":
+            first_track = float(r["t_s"])
     if not t:
         raise ValueError(f"{log_path}: no control cycles in the flight log")
     tr = Track(Path(log_path).stem, np.asarray(t), np.asarray(veh), obj_est=np.asarray(obj_est),
@@ -94,20 +91,15 @@ def load_flight(log_path: str | Path, ground_truth: str | Path | None = None) ->
 
 
 def _add_ground_truth(tr: Track, path, first_track: float | None) -> None:
+    from .sitl_mission import ground_truth_samples
+
     gt_t, gt_p, gt_o, gt_off = [], [], [], None
-    with open(path) as f:
-        for line in f:
-            try:
-                r = json.loads(line)
-            except ValueError:
-                continue
-            if "header" in r or "t_s" not in r:
-                continue
-            gt_t.append(float(r["t_s"]))
-            gt_p.append(_nan3(r.get("pos_w_m")))
-            gt_o.append(_nan3(r.get("object_pos_w_m")))
-            if gt_off is None and r.get("mode") == "OFFBOARD":
-                gt_off = float(r["t_s"])
+    for r in ground_truth_samples(path):
+        gt_t.append(float(r["t_s"]))
+        gt_p.append(_nan3(r.get("pos_w_m")))
+        gt_o.append(_nan3(r.get("object_pos_w_m")))
+        if gt_off is None and r.get("mode") == "OFFBOARD":
+            gt_off = float(r["t_s"])
     if not gt_t:
         return
     offset = (gt_off - first_track) if gt_off is not None and first_track is not None else 0.0

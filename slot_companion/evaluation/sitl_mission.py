@@ -83,35 +83,41 @@ def _in_image(cam_pos, R_w_c, obj, cam_cfg) -> bool:
     return 0.0 <= u < cam_cfg.width_px and 0.0 <= v < cam_cfg.height_px
 
 
-def ground_truth_summary(path: str | Path, cam_cfg) -> dict:
-    """What the SITL's ground truth says about the flight (times in simulated seconds)."""
-    modes: list[tuple[float, str]] = []
-    t_armed = t_disarmed = None
-    off_t, dist, dist_xy, seen, alt = [], [], [], [], []
-    last = None
+def ground_truth_samples(path: str | Path):
+    """The samples of a SITL ground-truth log (``slot-sitl --log``), in order: not the header, not the
+    fault start / end lines, not a line cut by the SITL's stop."""
     with open(path) as f:
         for line in f:
             try:
                 r = json.loads(line)
             except ValueError:
                 continue
-            if "header" in r or "t_s" not in r:  # the header, fault start / end lines
-                continue
-            last = r
-            if not modes or modes[-1][1] != r["mode"]:
-                modes.append((r["t_s"], r["mode"]))
-            if r["armed"] and t_armed is None:
-                t_armed = r["t_s"]
-            if not r["armed"] and t_armed is not None and t_disarmed is None:
-                t_disarmed = r["t_s"]
-            alt.append(r["pos_w_m"][2])
-            if r["mode"] == "OFFBOARD":
-                off_t.append(r["t_s"])
-                if r["object_pos_w_m"] is not None:
-                    d = np.asarray(r["object_pos_w_m"]) - np.asarray(r["pos_w_m"])
-                    dist.append(float(np.linalg.norm(d)))
-                    dist_xy.append(float(np.linalg.norm(d[:2])))
-                    seen.append(_in_image(r["cam_pos_w_m"], r["R_w_c"], r["object_pos_w_m"], cam_cfg))
+            if "header" not in r and "t_s" in r:
+                yield r
+
+
+def ground_truth_summary(path: str | Path, cam_cfg) -> dict:
+    """What the SITL's ground truth says about the flight (times in simulated seconds)."""
+    modes: list[tuple[float, str]] = []
+    t_armed = t_disarmed = None
+    off_t, dist, dist_xy, seen, alt = [], [], [], [], []
+    last = None
+    for r in ground_truth_samples(path):
+        last = r
+        if not modes or modes[-1][1] != r["mode"]:
+            modes.append((r["t_s"], r["mode"]))
+        if r["armed"] and t_armed is None:
+            t_armed = r["t_s"]
+        if not r["armed"] and t_armed is not None and t_disarmed is None:
+            t_disarmed = r["t_s"]
+        alt.append(r["pos_w_m"][2])
+        if r["mode"] == "OFFBOARD":
+            off_t.append(r["t_s"])
+            if r["object_pos_w_m"] is not None:
+                d = np.asarray(r["object_pos_w_m"]) - np.asarray(r["pos_w_m"])
+                dist.append(float(np.linalg.norm(d)))
+                dist_xy.append(float(np.linalg.norm(d[:2])))
+                seen.append(_in_image(r["cam_pos_w_m"], r["R_w_c"], r["object_pos_w_m"], cam_cfg))
     if last is None:
         raise ValueError(f"{path}: no ground-truth samples")
     out = {
