@@ -363,3 +363,16 @@ def start_in_thread(options: RunnerOptions) -> tuple[SitlRunner, threading.Threa
     th = threading.Thread(target=runner.run, args=(stop,), name="sitl-runner", daemon=True)
     th.start()
     return runner, th, stop
+
+
+def ground_truth_samples(path: str | Path):
+    """The samples of a ground-truth log written by ``--log``, in order: not the header, not the fault
+    start / end lines, not a line cut by a stop."""
+    with open(path) as f:
+        for line in f:
+            try:
+                r = json.loads(line)
+            except ValueError:
+                continue
+            if "header" not in r and "t_s" in r:
+                yield r

@@ -91,7 +91,7 @@ def load_flight(log_path: str | Path, ground_truth: str | Path | None = None) ->
 
 
 def _add_ground_truth(tr: Track, path, first_track: float | None) -> None:
-    from .sitl_mission import ground_truth_samples
+    from sitl.runner import ground_truth_samples  # evaluation may read the SITL's logs
 
     gt_t, gt_p, gt_o, gt_off = [], [], [], None
     for r in ground_truth_samples(path):

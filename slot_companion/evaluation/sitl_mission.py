@@ -83,24 +83,13 @@ def _in_image(cam_pos, R_w_c, obj, cam_cfg) -> bool:
     return 0.0 <= u < cam_cfg.width_px and 0.0 <= v < cam_cfg.height_px
 
 
-def ground_truth_samples(path: str | Path):
-    """The samples of a SITL ground-truth log (``slot-sitl --log``), in order: not the header, not the
-    fault start / end lines, not a line cut by the SITL's stop."""
-    with open(path) as f:
-        for line in f:
-            try:
-                r = json.loads(line)
-            except ValueError:
-                continue
-            if "header" not in r and "t_s" in r:
-                yield r
-
-
 def ground_truth_summary(path: str | Path, cam_cfg) -> dict:
     """What the SITL's ground truth says about the flight (times in simulated seconds)."""
     modes: list[tuple[float, str]] = []
     t_armed = t_disarmed = None
     off_t, dist, dist_xy, seen, alt = [], [], [], [], []
+    from sitl.runner import ground_truth_samples
+
     last = None
     for r in ground_truth_samples(path):
         last = r
