@@ -96,7 +96,7 @@ PARAM_DEFAULTS: dict[str, tuple[float, str, float, float]] = {
     "MPC_XY_VEL_MAX": (12.0, "f", 0.5, 20.0),  # m/s
     "MPC_Z_VEL_MAX_UP": (3.0, "f", 0.5, 8.0),  # m/s
     "MPC_Z_VEL_MAX_DN": (1.5, "f", 0.5, 4.0),  # m/s
-    "COM_OF_LOSS_T": (1.0, "f", 0.0, 60.0),  # s
+    "COM_OF_LOSS_T": (0.5, "f", 0.0, 60.0),  # s (PX4 1.14+: 1.0; older PX4 and this SITL: 0.5)
     "COM_OBL_RC_ACT": (0, "i", 0, 7),  # 0 position, 1 altitude, 2 stabilized, 3 return, 4 land, 5 hold, 6/7 off
     "COM_DISARM_LAND": (2.0, "f", -1.0, 20.0),  # s, <= 0 disables
     "COM_DISARM_PRFLT": (10.0, "f", -1.0, 30.0),  # s, <= 0 disables

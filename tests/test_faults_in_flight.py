@@ -49,8 +49,8 @@ from slot_companion.runtime.mission import Mission
 
 AUTOPILOT = (1, 1)
 #: m: outside a landing the vehicle's centre (0.1 m up at rest) stays above this. (Not failsafe.min_altitude_m: after
-#: a link drop the autopilot flies the last attitude setpoint it got for COM_OF_LOSS_T, 1 s, which took the vehicle
-#: down to 0.50 m once, from 1.2 m; docs/results/faults.md)
+#: a link drop the autopilot flies the last attitude setpoint it got for COM_OF_LOSS_T; with 1 s that took the vehicle
+#: down to 0.10 m once, from 1.2 m, hence the SITL's and the limit's 0.5 s; docs/results/faults.md)
 GROUND_MARGIN_M = 0.3
 #: The flights fly a gentler tracker than the defaults, so that what is checked is the faults' handling, not the
 #: tracker's dives: OT-MPC's altitude band is soft like its distance band, and finding the object again far away
@@ -733,7 +733,7 @@ def _check_pilot_flight(cfg, f: FlightView, seen: dict) -> None:
         d0, d1 = fault_window(f.events, "link_drop")
         t_exit = next(s[0] for s in segs if s[0] > d0 and s[2] != "OFFBOARD")
         report["link_drop_offboard_exit_s"] = round(t_exit - d0, 3)
-        assert t_exit - d0 <= 1.0 + 0.2  # COM_OF_LOSS_T + 0.2 s; measured 1.0x s
+        assert t_exit - d0 <= 0.5 + 0.2  # COM_OF_LOSS_T + 0.2 s
         assert any(d0 < t < d0 + cfg.failsafe.state_timeout_s + 0.5 for t in fs), fs
         lost = f.event_sim("phase_link_lost")
         assert any(d0 + cfg.failsafe.heartbeat_timeout_s - 0.1 < t < d1 + 0.5 for t in lost), lost

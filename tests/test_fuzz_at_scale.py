@@ -130,7 +130,7 @@ def test_100k_hostile_packets_in_flight_are_refused_and_counted_and_the_stream_h
     # the SITL refused them too: measured 40 090 malformed, 11 085 under its own id (system 1)
     assert sitl_counts["malformed"] >= 10_000 and sitl_counts["own_or_zero_id"] >= 1_000, sitl_counts
     # the stream keeps its rate: measured 98.8 Hz, largest gap 79 ms (load 0.2; without the fuzz 20-40 ms);
-    # bounds 90 Hz and 0.15 s (COM_OF_LOSS_T is 1 s)
+    # bounds 90 Hz and 0.15 s (COM_OF_LOSS_T is 0.5 s)
     assert c["setpoint_rate_hz"] >= 90.0 and c["max_setpoint_gap_s"] <= 0.15, c
     # refused and counted by kind: garbage and flipped bytes as malformed, the second system by type,
     # and the autopilot-id messages with impossible values by the telemetry's checks

@@ -6,7 +6,8 @@ to POSCTL, later selects OFFBOARD again; then the service gets SIGTERM in the ai
 ``.tlog`` and the SITL's ground truth: the companion never sent ARM, TAKEOFF, LAND or DO_SET_MODE; its
 tracking setpoints stopped within one control period of the heartbeat that showed POSCTL, and it streamed
 holds at the current pose from then on; OFFBOARD was entered only when the pilot selected it; SIGTERM
-exits 0 and leaves the vehicle flying (no landing of its own).
+exits 0 after a hand-back on holds (its last setpoints hold the current pose) and leaves the vehicle
+flying (no landing of its own).
 """
 
 from __future__ import annotations
@@ -94,6 +95,12 @@ def test_the_pilot_hands_over_takes_back_and_the_service_stops(tmp_path):
     commands = [m for _, m in sent if m.get_type() in ("COMMAND_LONG", "COMMAND_INT")]
     assert not [m for m in commands if m.command in FORBIDDEN], [m.command for m in commands]
     assert not [m for _, m in sent if m.get_type() == "SET_MODE"]
+    # stopped while tracking, it handed back on holds: the setpoint PX4 flies for COM_OF_LOSS_T is a position hold
+    setpoints = [(t, m.get_type()) for t, m in sent if m.get_type() in ("SET_ATTITUDE_TARGET",
+                                                                        "SET_POSITION_TARGET_LOCAL_NED")]  # fmt: skip
+    t_last_att = max(t for t, kind in setpoints if kind == "SET_ATTITUDE_TARGET")
+    last_holds = [t for t, kind in setpoints if t > t_last_att]
+    assert setpoints[-1][1] == "SET_POSITION_TARGET_LOCAL_NED" and len(last_holds) >= 5, len(last_holds)
 
     # 2. the switch to POSCTL: the autopilot's heartbeats as the companion received them
     hbs = [(t, _mode(m)) for t, d, m in recs if d == "in" and m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]

@@ -153,7 +153,7 @@ def test_kill_9_mid_flight_then_a_restart_neither_flies_nor_tracks_by_itself(tmp
     # the killed process: the autopilot left OFFBOARD after COM_OF_LOSS_T, then held where it was
     t_exit = next(r["t_s"] for r in samples if r["t_s"] > t_kill_sim and r["mode"] != "OFFBOARD")
     report["offboard_exit_after_kill_s"] = round(t_exit - t_kill_sim, 3)
-    assert t_exit - t_kill_sim <= 1.0 + LOSS_MARGIN_S, report  # COM_OF_LOSS_T = 1 s; measured 1.0x s
+    assert t_exit - t_kill_sim <= 0.5 + LOSS_MARGIN_S, report  # COM_OF_LOSS_T = 0.5 s
     assert next(r for r in samples if r["t_s"] >= t_exit)["mode"] == "POSCTL"
     hold = np.asarray([r["pos_w_m"] for r in samples if t_exit <= r["t_s"] <= t_exit + 3.5])
     at_kill = next(r["pos_w_m"] for r in samples if r["t_s"] >= t_kill_sim)

@@ -75,11 +75,12 @@ def test_param_values_decode_px4_bytewise_integers():
 
 def test_offboard_refused_when_the_autopilot_is_laxer_than_the_limits():
     fs = CFG.failsafe
-    ok = AutopilotParams(0.45, 1.0, 0)
+    ok = AutopilotParams(0.45, 0.5, 0)
     assert offboard_refusal(ok, fs) is None
     assert "COM_OF_LOSS_T 5 s" in offboard_refusal(AutopilotParams(0.45, 5.0, 0), fs)
-    assert "COM_OBL_RC_ACT 6" in offboard_refusal(AutopilotParams(0.45, 1.0, 6), fs)  # terminate
-    assert "COM_OBL_RC_ACT 3" in offboard_refusal(AutopilotParams(0.45, 1.0, 3), fs)  # return: not allowed here
+    assert "COM_OF_LOSS_T 1 s" in offboard_refusal(AutopilotParams(0.45, 1.0, 0), fs)  # PX4 1.14+'s default
+    assert "COM_OBL_RC_ACT 6" in offboard_refusal(AutopilotParams(0.45, 0.5, 6), fs)  # terminate
+    assert "COM_OBL_RC_ACT 3" in offboard_refusal(AutopilotParams(0.45, 0.5, 3), fs)  # return: not allowed here
     assert "could not be read" in offboard_refusal(AutopilotParams(0.45, None, 0), fs)
     assert hover_seed(AutopilotParams(0.52, 1.0, 0), 0.45) == 0.52
     assert hover_seed(AutopilotParams(None, 1.0, 0), 0.45) == 0.45

@@ -216,7 +216,7 @@ def test_param_protocol(sitl):
     assert runner.vehicle.autopilot.params["COM_OBL_RC_ACT"] == 5
     a.mav.param_request_read_send(1, 1, b"COM_OF_LOSS_T", -1)
     pv = a.wait("PARAM_VALUE", lambda m: m.param_id == "COM_OF_LOSS_T")
-    assert pv.param_value == 1.0
+    assert pv.param_value == 0.5
     a.mav.param_request_list_send(1, 1)
     first = a.wait("PARAM_VALUE")
     assert first.param_count == len(runner.vehicle.autopilot.params)

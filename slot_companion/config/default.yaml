@@ -217,8 +217,10 @@ failsafe:
   max_tilt_rad: 0.7               # rad, setpoints beyond are clipped [chosen: vehicle class]
   min_altitude_m: 0.5             # m above home [chosen: hand-set]
   geofence_radius_m: 20.0         # m around home [chosen: hand-set]
-  max_offboard_loss_timeout_s: 1.0  # s, offboard refused if the autopilot's COM_OF_LOSS_T is longer
-                                  # [chosen: PX4's default 1 s]
+  max_offboard_loss_timeout_s: 0.5  # s, offboard refused if the autopilot's COM_OF_LOSS_T is longer: for
+                                  # that long after a lost link the autopilot flies our last attitude setpoint
+                                  # (1 s lost up to 1.1 m of height in the SITL's fault flights) [chosen: safety;
+                                  # PX4 1.14+ defaults to 1 s: set COM_OF_LOSS_T 0.5 on the vehicle]
   offboard_loss_actions: [0, 1, 4, 5]   # COM_OBL_RC_ACT values accepted: 0 position, 1 altitude, 4 land,
                                   # 5 hold; 2 stabilized, 3 return, 6 terminate, 7 disarm refused [chosen: safety]
 

@@ -37,6 +37,7 @@ from .restart_guard import boot_wall_time_s, flown_since_boot, mark_armed
 
 log = logging.getLogger(__name__)
 
+HANDBACK_HOLD_S = 0.2  # s of hold setpoints before a stopped pilot-mode session goes quiet in OFFBOARD
 GIMBAL_STATUS_GRACE_S = 0.5  # s after taking the gimbal before GIMBAL_MANAGER_STATUS must show us
 OURS_AFTER_TAKEOFF = ("AUTO.TAKEOFF", "AUTO.LOITER")  # modes a takeoff of ours goes through
 
@@ -276,8 +277,17 @@ class PilotSequencer(_Sequencer):
             await self.release_gimbal()
 
     async def safe_end(self) -> None:
-        """Stop commanding: the autopilot holds on its own (or the pilot flies). Never a mode, never LAND."""
-        self.d.stop_streaming()
+        """Stop commanding: the autopilot holds on its own (or the pilot flies). Never a mode, never LAND.
+
+        Stopped while tracking in OFFBOARD, it first streams holds at the current pose for ``HANDBACK_HOLD_S``,
+        so that the setpoint PX4 keeps flying for ``COM_OF_LOSS_T`` is a position hold, not a tilted attitude."""
+        d = self.d
+        if d.streamer.state == "track" and d.link.autopilot.mode == "OFFBOARD" and (
+                d.link.autopilot_age_s() <= self.cfg.failsafe.heartbeat_timeout_s):  # fmt: skip
+            d.streamer.set_state("hold")
+            await asyncio.sleep(HANDBACK_HOLD_S)
+            d.mark("handback_hold", hold_setpoints=d.counters.hold_setpoints_sent)
+        d.stop_streaming()
 
 
 # ---------------------------------------------------------------------------------------------- auto
