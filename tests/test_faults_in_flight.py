@@ -4,13 +4,16 @@ companion's flight log and ``.tlog``, the SITL's ground truth) we check, per fau
 action, that the vehicle never came near the ground outside a landing, that every setpoint on the wire was
 finite and in bounds, and that tracking resumed after the faults it can ride out.
 
-Two flights of < 60 s wall each:
+Three flights of < 60 s wall each:
 - ``auto`` start mode (``fly``'s): forced solver failures (a companion-side hook that makes SL-MPC, then OT-MPC,
   fail for a few cycles), camera stall, camera corruption, occlusion, NaN / inf / absurd telemetry, IMU dropout, the
   object dashing out of range: each is ridden out and the mission completes (lands, disarms).
 - ``pilot`` start mode (the service's): a link drop, an autopilot reboot, a ground station taking the vehicle and
   forced persistent solver failures each end tracking; the companion holds (or leaves the vehicle to the
-  autopilot), and tracks again only after the pilot (``tests/gcs_pilot.py``) selects OFFBOARD again.
+  autopilot), and tracks again only after the pilot (``tests/gcs_pilot.py``) selects OFFBOARD again; a one-way
+  telemetry loss ends it in a hold that still reaches the autopilot.
+- load: one busy process per core for 10 s of an ``auto`` flight; the companion sees the overload in its own
+  timing, sheds perception frames and view plans, gives that up after the load, and the stream holds its bounds.
 
 Times: ``sim`` is the SITL's simulated clock (the faults' and the ground truth's); tlog records carry the wall
 clock and are mapped to sim time through the autopilot's time stamps (``SimTime``). The machine is a loaded
@@ -26,6 +29,7 @@ import asyncio
 import contextlib
 import json
 import math
+import os
 import socket
 import subprocess
 import sys
@@ -565,12 +569,13 @@ PILOT_FAULTS = (
     "link_drop@12+3.5:endpoint=0",  # the companion's link only (the pilot's stays): > heartbeat_timeout_s (3 s)
     "autopilot_reboot@22+2",  # back at 24 s in POSCTL, a new boot
     "gcs_mode_switch@30:mode=POSCTL",  # a ground station takes the vehicle
+    "telemetry_loss@44.5+1.5:endpoint=0",  # one way: the companion hears nothing, its setpoints still arrive
 )
 PILOT_SOLVER_FAIL_S = (36.0, 40.5)  # SL-MPC fails from 36 s until the pilot took the vehicle back, at 40.5 s
 PILOT_HANDOVERS_S = (6.0, 17.0, 26.5, 32.0, 42.5)  # sim s at (or after) which the pilot selects OFFBOARD
 PILOT_CHECKS_S = (10.5, 20.5, 28.5, 34.5)  # sim s: before each fault, the pilot hands over again if the
 # companion is not tracking (a failsafe of its own, e.g. SL-MPC failing 11 cycles in a row on this loaded machine)
-PILOT_STOP_S = 46.5
+PILOT_STOP_S = 48.0
 
 
 def _pilot_script(pilot, pipeline, phase, stop) -> dict:
@@ -723,7 +728,7 @@ def _check_pilot_flight(cfg, f: FlightView, seen: dict) -> None:
         fs = f.event_sim("failsafe")
         pre = f.event_sim("preempted")
         report["companion_failsafe_reasons"] = [e["reason"] for e in f.fl_events if e["event"] == "failsafe"]
-        for kind in ("link_drop", "autopilot_reboot", "gcs_mode_switch"):
+        for kind in ("link_drop", "autopilot_reboot", "gcs_mode_switch", "telemetry_loss"):
             assert tracking_at(fault_window(f.events, kind)[0] - 0.01), f"not tracking when {kind} began"
         report["companion_failsafes_s"] = [round(t, 2) for t in fs]
         report["companion_preempted_s"] = [round(t, 2) for t in pre]
@@ -795,5 +800,117 @@ def _check_pilot_flight(cfg, f: FlightView, seen: dict) -> None:
         assert report["solver_hold_drift_m"] < 0.3 and report["solver_hold_offset_m"] < 0.5
         seg = next(s for s in off if s[0] <= t_fs <= s[1])
         assert seg[1] >= seen["taken_at"] - 0.1  # it stayed in OFFBOARD, holding, until the pilot took it
+        # 5. one-way telemetry loss (1.5 s < heartbeat_timeout_s): the state goes stale -> failsafe; its holds still
+        # reach the autopilot, which stays in OFFBOARD and holds the frozen pose; no attitude setpoint after the
+        # failsafe (the companion waits for the pilot's next handover, also once it hears the vehicle again)
+        l0, l1 = fault_window(f.events, "telemetry_loss")
+        t_fs = next(t for t in fs if t > l0)
+        report["telemetry_loss_failsafe_after_s"] = round(t_fs - l0, 3)
+        assert t_fs - l0 < cfg.failsafe.state_timeout_s + 0.5
+        t_stop = PILOT_STOP_S  # sim s: the pilot script stopped the companion then
+        after = [t for t in att_sim if t_fs + period + 0.005 < t <= t_stop]
+        assert not after, f"{len(after)} attitude setpoints after the telemetry-loss failsafe"
+        seg = next(s for s in off if s[0] <= l0 <= s[1])
+        assert seg[1] >= t_stop - 0.1, report["modes"]  # the holds got through: still OFFBOARD at the stop
+        hold = f.positions(l1, t_stop)
+        report["telemetry_loss_hold_drift_m"] = round(float(np.max(np.linalg.norm(hold - hold[0], axis=1))), 3)
+        assert report["telemetry_loss_hold_drift_m"] < 0.3
     finally:
         print("pilot faults flight:", json.dumps(report))
+
+
+# ------------------------------------------------------------------------------------------ flight 3: load
+LOAD_S = (9.0, 19.0)  # sim s: one busy process per core (other software on the onboard computer), from / until
+LOAD_DURATION_S = 22.0  # s tracking in OFFBOARD (to ~25 s sim), then land
+
+
+def _load_script(clock: GcsClock, stop: threading.Event, seen: dict) -> None:
+    """A thread: at LOAD_S[0] start one ``while True: pass`` process per core, at LOAD_S[1] kill them."""
+    while clock.sim_s < LOAD_S[0] and not stop.is_set():
+        time.sleep(0.01)
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 1)]
+    seen["load_on_sim_s"] = clock.sim_s
+    try:
+        while clock.sim_s < LOAD_S[1] and not stop.is_set():
+            time.sleep(0.01)
+    finally:
+        for p in burners:
+            p.kill()
+            p.wait()
+        seen["load_off_sim_s"] = clock.sim_s
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_a_busy_process_per_core_sheds_perception_and_views_and_the_stream_holds(tmp_path):
+    from slot_companion.runtime.service import serve
+    from slot_companion.runtime.streamer import RESEND_PERIODS
+
+    cfg = load_config([], [*FLIGHT_SET, f"runtime.state_dir={tmp_path}"])
+    sitl = start_sitl(tmp_path, duration_s=90.0)
+    clock, stop, seen = GcsClock(sitl.gcs_port), threading.Event(), {}
+    loader = threading.Thread(target=_load_script, args=(clock, stop, seen), daemon=True)
+    loader.start()
+    try:
+        result, log_path = await serve(
+            cfg, url=f"udpin:127.0.0.1:{sitl.companion_port}", camera_url=f"sitl://127.0.0.1:{sitl.camera_port}",
+            mission=Mission(duration_s=LOAD_DURATION_S), log_dir=str(tmp_path), start_mode="auto",
+            install_signal_handlers=False,
+        )  # fmt: skip
+    finally:
+        stop.set()
+        loader.join(5.0)
+        clock.close()
+        sitl.stop()
+    f = FlightView(cfg, Path(log_path), sitl)
+    c = f.summary["counters"]
+    report: dict = {"load": seen, "counters": {k: c.get(k) for k in (
+        "overload_transitions", "overloaded_ticks", "frames_shed", "skipped_cycles", "missed_deadlines", "cycles",
+        "setpoints_resent", "stale_holds", "view_slots_deferred")}}  # fmt: skip
+    try:
+        assert result.status == "completed", (result.status, result.reason)
+        on, off = seen["load_on_sim_s"], seen["load_off_sim_s"]
+        segs = mode_segments(f.samples)
+        t_off = next(a for a, _, m in segs if m == "OFFBOARD")
+        t_land = next(a for a, _, m in segs if m == "AUTO.LAND")
+        assert t_off < on and off < t_land, (segs, seen)  # the load fell inside the tracking
+        report["min_altitude_m"] = round(assert_never_near_ground(f.samples, t_off, t_land), 3)
+        report["setpoints"] = check_setpoints(f.recs, cfg)
+        # the overload is seen, reported and shed while the load runs, and given up once it stopped
+        ov, cleared = f.event_sim("overload"), f.event_sim("overload_cleared")
+        report["overload_s"], report["overload_cleared_s"] = [round(t, 2) for t in ov], [round(t, 2) for t in cleared]
+        def overloaded_at(t: float) -> bool:
+            marks = sorted([(x, True) for x in ov] + [(x, False) for x in cleared])
+            return bool([m for x, m in marks if x <= t]) and [m for x, m in marks if x <= t][-1]
+
+        # (the window needs 1 s of ticks; the SITL's clock slips under load, so allow 2 s)
+        under = [overloaded_at(t) for t in np.arange(on + 2.0, off, 0.1)]
+        report["overloaded_share_of_load"] = round(float(np.mean(under)), 3)
+        assert np.mean(under) >= 0.9, report
+        assert c["frames_shed"] > 0, report
+        assert any(off < t < off + 3.0 for t in cleared) and not overloaded_at(t_land), report  # given up after
+        # the stream: its rate under load, and no tracking setpoint on the wire longer than the re-send bound
+        out = [(float(t), m) for t, d, m in f.recs if d == "out" and m.get_type() in (
+            "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED")]  # fmt: skip
+        t_out = f.sim(np.asarray([t for t, _ in out]))
+        n_load = int(np.sum((t_out >= on) & (t_out < off)))
+        report["setpoint_rate_under_load_hz"] = round(n_load / (off - on), 1)
+        report["object_in_image_under_load"] = round(f.in_image(on, off), 3)  # reported: the load's cost
+        report["object_in_image_before_load"] = round(f.in_image(t_off + 2.0, on), 3)
+        report["cycles_per_s_under_load"] = round(float(np.sum((f.cycle_t >= on) & (f.cycle_t < off))) / (off - on), 1)
+        wall = np.asarray([t for t, _ in out])
+        gaps = np.diff(wall[(t_out >= on) & (t_out < off)])
+        report["max_setpoint_gap_under_load_s"] = round(float(gaps.max()), 3)
+        period = 1.0 / cfg.runtime.control_rate_hz
+        longest, run0, prev = 0.0, None, None
+        for t, m in out:
+            key = (tuple(m.q), m.thrust) if m.get_type() == "SET_ATTITUDE_TARGET" else None
+            if key is not None and key == prev:
+                longest = max(longest, t - run0)
+            else:
+                run0 = t
+            prev = key
+        report["longest_unchanged_attitude_s"] = round(longest, 4)
+        assert longest <= RESEND_PERIODS * period + 0.5 * period + 0.005, report  # the bound, half a period, jitter
+    finally:
+        print("load flight:", json.dumps(report))

@@ -76,14 +76,38 @@ def test_nan_state_and_bad_reference_fail_cleanly(mpc1):
     assert mpc1.solve(0.01, mpc1.model.hover_state(np.zeros(3)), path, views).status is PlanStatus.OK
 
 
-def test_infeasible_start_is_failed_not_silent(mpc1):
-    """Gimbal at 1.55 rad moving down at 2 rad/s: no admissible acceleration keeps it below 1.57 rad."""
+@pytest.mark.parametrize("case", ["gimbal", "yaw_rate"])
+def test_a_start_beyond_the_bounds_is_planned_back_not_failed(mpc1, case):
+    """A measured state the bounded inputs cannot bring inside its bounds by the next stage (the gimbal at
+    1.55 rad moving down at 2 rad/s against its 1.57 rad stop; a yaw rate of 3.3 rad/s against 2 rad/s, as the
+    autopilot flew in a CI run, where SL-MPC failed 10 cycles in a row and the mission ended in the failsafe): the
+    QP step is solved again elastic: the plan violates the bound only as long as the bounded inputs must (measured:
+    gimbal 0.13, 0.18, 0.13 rad over at stages 1-3, yaw rate 0.85, 0.39 rad/s at stages 1-2), then stays inside."""
     mpc1.reset()
-    x = mpc1.model.hover_state(np.zeros(3), 0.0, np.array([1.55]))
-    x[14] = 2.0
-    res = mpc1.solve(0.0, x, np.zeros((mpc1.N + 1, 3)), np.tile(_view(0, -0.4), (mpc1.N, 1)))
-    assert res.status is PlanStatus.FAILED and "infeasible" in res.message
-    assert np.all(np.isfinite(res.u0))
+    b = mpc1.ocp.bounds
+    x = mpc1.model.hover_state(np.array([0.0, 0.0, 1.0]), 0.0, np.array([1.55 if case == "gimbal" else 0.7]))
+    if case == "gimbal":
+        x[14] = 2.0
+    else:
+        x[3:7] = euler_to_quat(-0.32, 0.57, -0.8)
+        x[10:13] = [0.3, 0.5, -3.3]
+    path, views = np.tile([0.0, 0.0, 1.0], (mpc1.N + 1, 1)), np.tile(_view(-1.5, -0.6), (mpc1.N, 1))
+    res = mpc1.solve(0.0, x, path, views)
+    assert res.status is PlanStatus.NOT_CONVERGED and res.usable and "elastic: optimal" in res.message, res.message
+    assert res.extras["elastic_violation"] > 0.0
+    _check_outputs(mpc1, res)
+    if case == "gimbal":
+        excess = res.x_pred[:, 13] - b.gimbal_angle_rad[1][0]
+    else:
+        excess = np.abs(res.x_pred[:, 12]) - b.body_rate_rad_s[2]
+    inside = np.flatnonzero(excess[1:] <= 1e-6) + 1
+    assert len(inside) and np.all(excess[inside[0]:] <= 1e-6), excess  # back inside, and stays inside
+    assert inside[0] <= 4 and np.max(excess[1:]) < (0.2 if case == "gimbal" else 0.9), excess
+    # (the L1 penalty trades violations between rows: roll rate 3.04-3.37 rad/s for 0.3 s in the yaw case) and
+    # from stage 4 (0.4 s) on every rate and gimbal bound holds again
+    assert np.all(np.abs(res.x_pred[4:, 10:13]) <= b.body_rate_rad_s + 1e-6)
+    assert np.all(res.x_pred[4:, 13] <= b.gimbal_angle_rad[1][0] + 1e-6)
+    assert np.all(np.abs(res.x_pred[4:, 14]) <= b.gimbal_rate_rad_s[0] + 1e-6)
 
 
 def test_outputs_stay_finite_and_in_bounds_from_hard_states(mpc1):

@@ -194,6 +194,13 @@ runtime:
                                   # [measured here: bench cycle median 3.7 ms]
   perception_latency_s: 0.01      # s, lockstep's model of the perception worker: frame -> snapshot in the control
                                   # cycle [measured here: bench perception median 3.4-3.7 ms, one control period]
+  overload:                       # the control loop's own timing says the computer is overloaded (runtime.overload)
+    window_s: 1.0                 # s of control ticks judged together [chosen: hand-set]
+    enter_late_fraction: 0.5      # late ticks (skipped, or woken > half a period late) that enter overload: half
+                                  # the control ticks lost [chosen: above a quiet 20 s fly here, 8-43 % per second]
+    leave_late_fraction: 0.3      # at most this many late in a window leaves it [chosen: hysteresis, below that]
+    view_rate_divisor: 4          # overloaded: view planner at view_planner_rate_hz / this [chosen: hand-set]
+    frame_stride: 2               # overloaded: perceive every this-th camera frame [chosen: hand-set]
 
 mavlink:
   url: "udpin:0.0.0.0:14540"      # pymavlink connection string; PX4 SITL's offboard port [chosen: interface]

@@ -279,6 +279,22 @@ class VioConfig(_Section):
 
 
 # --------------------------------------------------------------------------- runtime & links
+class OverloadConfig(_Section):
+    """When the control loop counts as overloaded, and what it then sheds (``runtime.overload``)."""
+
+    window_s: Pos
+    enter_late_fraction: Annotated[float, Field(gt=0.0, le=1.0)]
+    leave_late_fraction: Annotated[float, Field(ge=0.0, lt=1.0)]
+    view_rate_divisor: PosInt
+    frame_stride: PosInt
+
+    @model_validator(mode="after")
+    def _check(self) -> OverloadConfig:
+        _rule(self.leave_late_fraction < self.enter_late_fraction,
+              "leave_late_fraction must be < enter_late_fraction")  # fmt: skip
+        return self
+
+
 class RuntimeConfig(_Section):
     """Loop rates, low-level planner and state source. Naive chasing is ``ot_mpc.w_p: 0``."""
 
@@ -294,6 +310,7 @@ class RuntimeConfig(_Section):
     state_dir: str
     solve_time_s: NonNeg
     perception_latency_s: NonNeg
+    overload: OverloadConfig
 
     @model_validator(mode="after")
     def _check(self) -> RuntimeConfig:

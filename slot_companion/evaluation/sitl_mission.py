@@ -215,7 +215,8 @@ def fly(
                          "stale_holds", "max_setpoint_gap_s", "setpoint_interval_ms", "cycles", "skipped_cycles",
                          "missed_deadlines", "on_time_share", "control_slips", "loop_lag_ms", "pipeline_errors",
                          "rejected_setpoints", "frames", "frames_skipped", "cycle_ms", "perception_ms",
-                         "view_planner_ms", "view_slots_deferred", "hover_thrust")}}  # fmt: skip
+                         "view_planner_ms", "view_slots_deferred", "overload_transitions", "overloaded_ticks",
+                         "frames_shed", "hover_thrust")}}  # fmt: skip
     try:
         summary["flight_log_summary"] = flight_log_summary(log_path)
         gt = ground_truth_summary(gt_path, config.camera)

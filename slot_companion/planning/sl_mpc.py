@@ -18,7 +18,11 @@ SL-MPC's cost set (18) + (19) + velocity damping, per stage k (all weights from 
   W_ur on [f_u - m g, M_u, alpha_g]  (thrust about hover, so the regulariser does not bias altitude)
 Bounds: |roll|, |pitch| <= max_tilt (exact polynomial form), body rates, gimbal angles and rates
 (k >= 1; x_0 is the measured state), thrust in [thrust_min, max_thrust], |M| <= max_moment,
-|alpha_g| <= accel_max.
+|alpha_g| <= accel_max. A QP step that cannot meet the state bounds (a measured body rate, tilt or gimbal
+motion beyond its bound that the bounded inputs cannot undo by the next stage) is solved again elastic:
+each state bound gets a slack with an exact L1 penalty, so the plan violates the bounds only as much and as
+long as it must, and comes back inside (status NOT_CONVERGED, the violation in ``extras["elastic_violation"]``);
+the inputs' bounds stay hard. Without it such a state failed every cycle until the failsafe.
 
 The setpoints for the autopilot are read off the plan ahead of t (the attitude loop must be told
 where the attitude should be, not where it is): roll and pitch at t + ``attitude_lookahead_s[0]``,
@@ -62,6 +66,10 @@ DAQP_EXIT = {"1": "optimal", "2": "soft optimal", "-1": "infeasible", "-2": "cyc
 
 #: converge mode stops when the SQP step is below this (max abs entry: N, N m, rad/s^2)
 CONVERGED_STEP = 1e-6
+#: The elastic QP step (as SNOPT's elastic mode): slacks s >= 0 on the state bounds, cost + L1 * sum(s) + L2/2 * s's.
+#: L1 is far above the cost's gradients (~1e2 here), so a bound is given up only where no input can meet it.
+ELASTIC_L1 = 1e4
+ELASTIC_L2 = 1e2
 
 Residual = Callable[[ca.SX, ca.SX, ca.SX], ca.SX]
 TerminalResidual = Callable[[ca.SX, ca.SX], ca.SX]
@@ -202,6 +210,13 @@ class WholeBodyOcp:
                 QP_OPTIONS[cfg.sl_mpc.qp_solver],
             )  # fmt: skip
         self.max_iter = 1 if self.mode == "rti" else cfg.sl_mpc.max_iter
+        n_w, n_c = w.numel(), g_all.numel()
+        with _quiet_stdout():
+            self.qpsol_elastic = ca.conic(
+                f"{name}_qp_elastic", cfg.sl_mpc.qp_solver,
+                {"h": ca.Sparsity.dense(n_w + n_c, n_w + n_c), "a": ca.Sparsity.dense(2 * n_c, n_w + n_c)},
+                QP_OPTIONS[cfg.sl_mpc.qp_solver],
+            )  # fmt: skip
 
         # constraint bounds per stage k = 1..N: body rates, gimbal angles and rates, tilt margins <= 0
         b = self.bounds
@@ -285,7 +300,7 @@ class WholeBodyOcp:
         w = np.clip(U.ravel(), lbw, ubw)
         p = np.concatenate([x0, ref.ravel()])
         lam_a, lam_x = (self._lam_g, self._lam_x) if warm and self._lam_g is not None else (None, None)
-        converged, iterations, qp_status = False, 0, ""
+        converged, iterations, qp_status, elastic = False, 0, "", -1.0
         try:
             for iterations in range(1, self.max_iter + 1):
                 r, Jr, g, A = self._qp_data(w, p)
@@ -299,10 +314,15 @@ class WholeBodyOcp:
                 qp_status = str(qp_stats.get("return_status", ""))
                 qp_status = DAQP_EXIT.get(qp_status, qp_status)
                 if not qp_stats.get("success", False):
-                    self.reset()
-                    return self._failed(f"QP step {iterations} failed: {qp_status}", t0)
-                dw = np.asarray(sol["x"]).ravel()
-                lam_a, lam_x = np.asarray(sol["lam_a"]).ravel(), np.asarray(sol["lam_x"]).ravel()
+                    dw, violation, el_status = self._elastic_step(qp_args)
+                    if dw is None:
+                        self.reset()
+                        return self._failed(f"QP step {iterations} failed: {qp_status}; elastic: {el_status}", t0)
+                    qp_status, elastic = f"{qp_status}; elastic: {el_status}", max(elastic, violation)
+                    lam_a = lam_x = None
+                else:
+                    dw = np.asarray(sol["x"]).ravel()
+                    lam_a, lam_x = np.asarray(sol["lam_a"]).ravel(), np.asarray(sol["lam_x"]).ravel()
                 w = np.clip(w + dw, lbw, ubw)
                 if np.max(np.abs(dw)) < CONVERGED_STEP:
                     converged = True
@@ -317,7 +337,9 @@ class WholeBodyOcp:
             self.reset()
             return self._failed(f"non-finite solution (QP: {qp_status})", t0)
         status_text = f"{iterations} SQP iteration(s), QP: {qp_status}"
-        if self.mode == "rti":
+        if elastic >= 0.0:  # usable, but the state bounds were not all met: said
+            status = PlanStatus.NOT_CONVERGED
+        elif self.mode == "rti":
             status = PlanStatus.OK
         else:
             status = PlanStatus.OK if converged else PlanStatus.NOT_CONVERGED
@@ -325,6 +347,8 @@ class WholeBodyOcp:
         self._lam_g, self._lam_x = lam_a, lam_x
         u0 = Us[0].copy()
         extras = self._setpoints(Xs, Us)
+        if elastic >= 0.0:
+            extras["elastic_violation"] = elastic  # sum of the slacks (rad/s, rad, tilt margins) of the elastic step
         if cost is not None:
             extras["cost"] = cost
         return PlanResult(
@@ -337,6 +361,26 @@ class WholeBodyOcp:
             message="" if status is PlanStatus.OK else status_text,
             extras=extras,
         )
+
+    def _elastic_step(self, qp: dict) -> tuple[np.ndarray | None, float, str]:
+        """The QP step of ``qp`` (the arguments of ``qpsol``) with slacks on its general (state-bound) rows:
+        ``lba - s <= A dw <= uba + s``, ``s >= 0``, L1 + L2 penalised. Returns (dw or None, sum(s), status)."""
+        A = np.asarray(ca.DM(qp["a"]))
+        n_c, n_w = A.shape
+        eye, inf = np.eye(n_c), np.full(n_c, np.inf)
+        sol = self.qpsol_elastic(
+            h=np.block([[qp["h"], np.zeros((n_w, n_c))], [np.zeros((n_c, n_w)), ELASTIC_L2 * eye]]),
+            g=np.concatenate([qp["g"], np.full(n_c, ELASTIC_L1)]),
+            a=np.block([[A, eye], [A, -eye]]),
+            lba=np.concatenate([qp["lba"], -inf]), uba=np.concatenate([inf, qp["uba"]]),
+            lbx=np.concatenate([qp["lbx"], np.zeros(n_c)]), ubx=np.concatenate([qp["ubx"], inf]),
+        )  # fmt: skip
+        stats = self.qpsol_elastic.stats()
+        status = DAQP_EXIT.get(str(stats.get("return_status", "")), str(stats.get("return_status", "")))
+        z = np.asarray(sol["x"]).ravel()
+        if not stats.get("success", False) or not np.all(np.isfinite(z)):
+            return None, 0.0, status
+        return z[:n_w], float(np.sum(np.maximum(z[n_w:], 0.0))), status
 
     # ------------------------------------------------------------------ setpoints
     def _lookahead(self, tau_s: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:

@@ -58,6 +58,7 @@ class Counters:
     stale_holds: int = 0  # holds sent in track because the newest planner output was too old
     frames: int = 0
     frames_skipped: int = 0  # frames replaced by a newer one before a cycle took them
+    frames_shed: int = 0  # frames not perceived while overloaded (runtime.overload.frame_stride)
     frame_stalls: int = 0
     frame_errors: int = 0
     perception_restarts: int = 0  # perception processes that died and were started again
@@ -72,6 +73,8 @@ class Counters:
     perceive_ms: list = field(default_factory=list, repr=False)  # perception work per frame
     view_ms: list = field(default_factory=list, repr=False)  # view-planner slots
     view_slots_deferred: int = 0  # view plans put off to a later cycle (not enough time before the next tick)
+    overload_transitions: int = 0  # entries into and exits from overload (runtime.overload)
+    overloaded_ticks: int = 0  # control ticks while overloaded
 
     _SERIES = {"solve_ms": "cycle_ms", "gap_ms": "setpoint_interval_ms", "loop_lag_ms": "loop_lag_ms",
                "perceive_ms": "perception_ms", "view_ms": "view_planner_ms"}  # fmt: skip
@@ -169,7 +172,7 @@ class CompanionDaemon:
         self.hover = HoverThrustEstimator(config.vehicle.hover_thrust, config.hover_thrust, config.vehicle.gravity_m_s2)
         self.streamer = SetpointStreamer(config, link, self.telemetry, self.counters, clock, self.t0, self.hover)
         self.control = ControlLoop(config, pipeline, link, self.telemetry, self.streamer, self.counters, clock,
-                                   self.t0, flight_log, camera_url, frame_clock)  # fmt: skip
+                                   self.t0, flight_log, camera_url, frame_clock, mark=self.mark)  # fmt: skip
         self.timings: dict[str, float] = {}
         self.phase = "init"
         self._stop = asyncio.Event()
@@ -315,7 +318,7 @@ class CompanionDaemon:
 
     def status_line(self) -> str:
         """One line: phase, time (s), distance to the object (m, the plan's), object in view, the last
-        cycle time (ms) and the share of cycles over the control period so far."""
+        cycle time (ms), the share of cycles over the control period so far, and OVERLOADED while shedding."""
         st = self.control.last_status or {}
         ot = st.get("ot_mpc") or {}
         obj = st.get("object") or {}
@@ -327,7 +330,7 @@ class CompanionDaemon:
         late = f"{100.0 * c.missed_deadlines / c.cycles:3.0f} %" if c.cycles else "  - "
         dist = f"{d:4.2f}" if d is not None else "  - "
         return (f"{self.phase:<14s} t {self.now():6.1f} s  distance {dist} m  object in view {seen:<3s}  "
-                f"cycle {cyc} ms  late {late}")
+                f"cycle {cyc} ms  late {late}" + ("  OVERLOADED" if self.control.overload.overloaded else ""))
 
     async def _status_task(self) -> None:
         while True:

@@ -9,7 +9,8 @@ perception (docs/results/realtime.md).
 The parent shares the newest vehicle state (position, attitude, gimbal angles; world ENU, body FLU) in a
 small shared array; the child (``_main``) builds a :class:`~.perception_stage.PerceptionStage` from the
 configuration, opens the camera URL, and for each frame sends ``("snapshot", PerceptionSnapshot)`` through
-a pipe, or ``("stalled" | "corrupt" | "closed", text)``. Snapshots carry the frame's own clock; the parent
+a pipe, or ``("stalled" | "corrupt" | "closed", text)``; with a frame stride k > 1 (overload) it perceives
+every k-th frame only and says ``("shed", "")`` for the others. Snapshots carry the frame's own clock; the parent
 maps them to its own (:meth:`ControlLoop.camera`).
 """
 
@@ -31,7 +32,8 @@ class PerceptionProcess:
         self._state = ctx.Array("d", 1 + 3 + 4 + self.n_g)  # valid flag, pos, q_wb, gimbal angles
         self._recv, send = ctx.Pipe(duplex=False)
         self._stop = ctx.Event()
-        self.proc = ctx.Process(target=_main, args=(config, camera_url, self._state, send, self._stop),
+        self._stride = ctx.Value("i", 1)  # perceive every k-th frame (k > 1 while overloaded)
+        self.proc = ctx.Process(target=_main, args=(config, camera_url, self._state, send, self._stop, self._stride),
                                 name="slot-perception", daemon=True)  # fmt: skip
         self._send_end = send
 
@@ -50,6 +52,10 @@ class PerceptionProcess:
         with self._state.get_lock():
             self._state[:] = v.tolist()
 
+    def set_frame_stride(self, k: int) -> None:
+        """Perceive every ``k``-th frame from now on (1: all of them)."""
+        self._stride.value = max(1, int(k))
+
     def poll(self) -> bool:
         return self._recv.poll()
 
@@ -66,7 +72,7 @@ class PerceptionProcess:
         self._recv.close()
 
 
-def _main(config, camera_url: str, state, send, stop) -> None:
+def _main(config, camera_url: str, state, send, stop, stride) -> None:
     """The child: camera -> perception stage -> snapshots to the parent, until ``stop`` or the parent is gone."""
     from ..perception.frames import FrameCorrupt, FrameSourceClosed, FrameStalled, Intrinsics
     from ..perception.sources import open_frame_source
@@ -76,6 +82,7 @@ def _main(config, camera_url: str, state, send, stop) -> None:
     stage = PerceptionStage(config)
     source = open_frame_source(camera_url, Intrinsics.from_config(config.camera),
                                timeout_s=config.perception.frame_timeout_s)  # fmt: skip
+    n_read = 0
     try:
         while not stop.is_set():
             try:
@@ -89,6 +96,10 @@ def _main(config, camera_url: str, state, send, stop) -> None:
             except FrameSourceClosed as exc:
                 send.send(("closed", str(exc)))
                 stop.wait(1.0)
+                continue
+            n_read += 1
+            if n_read % stride.value:
+                send.send(("shed", ""))
                 continue
             with state.get_lock():
                 s = np.array(state[:], float)

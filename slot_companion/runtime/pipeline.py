@@ -389,6 +389,11 @@ class Pipeline:
         t0, views = self._views
         return _unit_rows(resample_rows(views, t0, dt, t, N + 1, dt))
 
+    def set_view_rate_hz(self, rate_hz: float) -> None:
+        """Ask for view plans at ``rate_hz`` from now on (the overload policy slows it; the views in between
+        are the last plan, shifted)."""
+        self.plan_period_s = 1.0 / rate_hz
+
     @property
     def view_request_pending(self) -> bool:
         return self._view_request is not None
@@ -470,5 +475,8 @@ class Pipeline:
 
 
 def _plan_status(res: PlanResult) -> dict:
-    return {"status": res.status.value, "solve_ms": _f(res.solve_time_s * 1e3), "iterations": int(res.iterations),
-            "message": res.message if res.status is not PlanStatus.OK else ""}  # fmt: skip
+    out = {"status": res.status.value, "solve_ms": _f(res.solve_time_s * 1e3), "iterations": int(res.iterations),
+           "message": res.message if res.status is not PlanStatus.OK else ""}  # fmt: skip
+    if res.extras.get("relaxed_bounds"):
+        out["relaxed_bounds"] = int(res.extras["relaxed_bounds"])
+    return out

@@ -16,6 +16,11 @@
   VISION_POSITION_ESTIMATE.
 - The view planner in its own slot: after a control cycle, in the same worker, when the time left before
   the next tick exceeds ``view_planner.time_budget_s`` (:meth:`ControlLoop._schedule_view_slot`).
+- Overload (:mod:`.overload`): each tick that finds the worker busy or wakes more than half a period late
+  is late; too many late ticks in a window and the loop sheds work in a defined way (the view planner at
+  1 / ``runtime.overload.view_rate_divisor`` of its rate, perception on every ``frame_stride``-th frame)
+  until the window is quiet again. Both transitions are flight-log events (``overload``,
+  ``overload_cleared``) and counted; the control cycle and the setpoint stream keep their rate.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 from ..mavlink.vision_messages import vo_messages
 from .flight_log import jsonable
+from .overload import OverloadChange, OverloadMonitor
 from .perception_worker import PerceptionProcess
 from .pipeline import CycleInputs, CycleOutputs
 from .telemetry import autopilot_time_to_local, predict_state
@@ -45,7 +51,8 @@ VIEW_SLOT_MARGIN_S = 0.001  # s of slack kept beyond the view planner's budget b
 
 class ControlLoop:
     def __init__(self, cfg, pipeline, link, telemetry, streamer, counters, clock: Callable[[], float], t0: float,
-                 flight_log=None, camera_url: str | None = None, frame_clock: str = "local") -> None:  # fmt: skip
+                 flight_log=None, camera_url: str | None = None, frame_clock: str = "local",
+                 mark: Callable[..., None] | None = None) -> None:  # fmt: skip
         if frame_clock not in ("local", "autopilot"):
             raise ValueError(f"frame_clock must be 'local' or 'autopilot', got {frame_clock!r}")
         self.cfg, self.pipeline, self.link, self.telemetry = cfg, pipeline, link, telemetry
@@ -64,6 +71,8 @@ class ControlLoop:
         self.cycle_index = 0
         self.generation = 0  # bumped by reset(): older cycles' outputs are stale
         self.vo_sent_t: float | None = None  # t_s of the last VO estimate sent to the autopilot
+        self.overload = OverloadMonitor.from_config(cfg)
+        self.mark = mark or (lambda name, **fields: None)
 
     # ------------------------------------------------------------------ camera
     async def camera(self) -> None:
@@ -73,6 +82,8 @@ class ControlLoop:
         while True:
             worker = PerceptionProcess(self.cfg, self.camera_url)
             worker.start()
+            if self.overload.overloaded:
+                worker.set_frame_stride(self.cfg.runtime.overload.frame_stride)
             gone = asyncio.Event()
 
             def readable(worker=worker, gone=gone) -> None:
@@ -103,6 +114,9 @@ class ControlLoop:
         if kind == "stalled":
             c.frame_stalls += 1
             return
+        if kind == "shed":
+            c.frames_shed += 1
+            return
         if kind in ("corrupt", "closed"):
             c.frame_errors += 1
             if kind == "closed":
@@ -131,7 +145,13 @@ class ControlLoop:
             if len(self.counters.loop_lag_ms) < 500_000:
                 self.counters.loop_lag_ms.append((now - next_t) * 1e3)  # scheduled vs actual wake-up
             self.last_tick = now
-            if self.solve is not None and not self.solve.done():
+            busy = self.solve is not None and not self.solve.done()
+            change = self.overload.tick(busy or now - next_t > 0.5 * period)
+            if change is not None:
+                self._on_overload(change)
+            if self.overload.overloaded:
+                self.counters.overloaded_ticks += 1
+            if busy:
                 self.counters.skipped_cycles += 1
             else:
                 snaps = tuple(self.snapshots)
@@ -159,6 +179,22 @@ class ControlLoop:
                 delay = 0.0
             self.next_tick_t = next_t
             await asyncio.sleep(max(0.0, delay))
+
+    def _on_overload(self, change: OverloadChange) -> None:
+        """Shed (or restore) the work :mod:`.overload` names, and say so."""
+        o, c = self.cfg.runtime.overload, self.counters
+        c.overload_transitions += 1
+        divisor, stride = (o.view_rate_divisor, o.frame_stride) if change.overloaded else (1, 1)
+        if hasattr(self.pipeline, "set_view_rate_hz"):
+            self.pipeline.set_view_rate_hz(self.cfg.runtime.view_planner_rate_hz / divisor)
+        if self.perception_worker is not None:
+            self.perception_worker.set_frame_stride(stride)
+        name = "overload" if change.overloaded else "overload_cleared"
+        self.mark(name, late_fraction=round(change.late_fraction, 3), view_planner_rate_hz=round(
+            self.cfg.runtime.view_planner_rate_hz / divisor, 3), frame_stride=stride)  # fmt: skip
+        if change.overloaded:
+            log.warning("overloaded: %.0f %% of the control ticks late in %.1f s; view planner and perception slowed",
+                        100.0 * change.late_fraction, o.window_s)  # fmt: skip
 
     def hung_s(self) -> float:
         """s the cycle in the worker has been running (0 when none runs)."""

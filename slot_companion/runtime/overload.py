@@ -1,0 +1,67 @@
+"""Overload of the onboard computer, judged from the control loop's own timing (pure; clocked by its caller).
+
+Each control tick reports whether it was late: the worker was still busy with the previous cycle (the tick
+skipped), or the event loop woke the tick more than half a period after its time. Over the last
+``window_s`` of ticks, a late fraction of ``enter_late_fraction`` or more enters overload; once in
+overload, a full window with at most ``leave_late_fraction`` late leaves it (hysteresis, so the state does
+not flicker).
+
+What overload changes is the supervisor's defined degradation (:class:`~.scheduler.ControlLoop` applies
+it): the view planner runs at 1 / ``view_rate_divisor`` of ``runtime.view_planner_rate_hz`` (its views are
+shifted in between), and the perception process perceives every ``frame_stride``-th camera frame. The
+control cycle itself (object filter, OT-MPC, SL-MPC or PAMPC, supervisor) and the setpoint stream keep
+their rate; the streamer's re-send bound still holds every tracking setpoint to fresh output.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class OverloadChange:
+    """A transition: ``overloaded`` is the new state, ``late_fraction`` the window's (0..1) that caused it."""
+
+    overloaded: bool
+    late_fraction: float
+
+
+class OverloadMonitor:
+    def __init__(self, control_rate_hz: float, window_s: float, enter_late_fraction: float,
+                 leave_late_fraction: float) -> None:  # fmt: skip
+        if not 0.0 <= leave_late_fraction < enter_late_fraction <= 1.0:
+            raise ValueError("need 0 <= leave_late_fraction < enter_late_fraction <= 1")
+        self.n = max(1, round(window_s * control_rate_hz))
+        self.enter, self.leave = enter_late_fraction, leave_late_fraction
+        self._late: deque[bool] = deque(maxlen=self.n)
+        self._count = 0
+        self.overloaded = False
+        self.transitions = 0
+
+    @classmethod
+    def from_config(cls, cfg) -> OverloadMonitor:
+        o = cfg.runtime.overload
+        return cls(cfg.runtime.control_rate_hz, o.window_s, o.enter_late_fraction, o.leave_late_fraction)
+
+    @property
+    def late_fraction(self) -> float:
+        """Late ticks / ticks in the window so far (0 before the first tick)."""
+        return self._count / len(self._late) if self._late else 0.0
+
+    def tick(self, late: bool) -> OverloadChange | None:
+        """One control tick; the transition it caused, or None."""
+        if len(self._late) == self.n:
+            self._count -= self._late[0]
+        self._late.append(bool(late))
+        self._count += bool(late)
+        if len(self._late) < self.n:
+            return None
+        f = self.late_fraction
+        if (not self.overloaded and f >= self.enter) or (self.overloaded and f <= self.leave):
+            self.overloaded = not self.overloaded
+            self.transitions += 1
+            self._late.clear()  # judge the new state on a window of its own
+            self._count = 0
+            return OverloadChange(self.overloaded, f)
+        return None

@@ -1,0 +1,64 @@
+"""The overload monitor (runtime.overload): a window of late control ticks enters overload, a quiet one leaves
+it, nothing in between flickers; and the scheduler's degradation follows it."""
+
+from __future__ import annotations
+
+import pytest
+
+from slot_companion.config import ConfigError, load_config
+from slot_companion.runtime.overload import OverloadMonitor
+
+
+def _feed(m: OverloadMonitor, late_every: int, n: int) -> list:
+    """n ticks, every ``late_every``-th late (0: none); the transitions."""
+    return [c for i in range(n) if (c := m.tick(late_every > 0 and i % late_every == 0)) is not None]
+
+
+def test_a_late_window_enters_overload_and_a_quiet_one_leaves_it():
+    m = OverloadMonitor(100.0, 1.0, 0.3, 0.1)
+    assert _feed(m, 5, 1000) == [] and not m.overloaded  # 20 % late: below the entry
+    changes = _feed(m, 2, 100)  # 50 % late: in within a window, once the sliding share reaches 30 %
+    assert [c.overloaded for c in changes] == [True] and 0.3 <= changes[0].late_fraction < 0.32
+    assert _feed(m, 5, 1000) == [] and m.overloaded  # 20 %: not quiet enough to leave
+    changes = _feed(m, 20, 100)  # 5 % late: out after one full window
+    assert [c.overloaded for c in changes] == [False] and not m.overloaded
+    assert m.transitions == 2
+
+
+def test_each_state_is_judged_on_a_full_window_of_its_own():
+    m = OverloadMonitor(100.0, 1.0, 0.3, 0.1)
+    _feed(m, 1, 100)  # all late: in
+    assert m.overloaded
+    assert _feed(m, 0, 99) == []  # 99 quiet ticks: not yet a window of the new state
+    assert [c.overloaded for c in _feed(m, 0, 1)] == [False]
+
+
+def test_the_limits_are_validated():
+    with pytest.raises(ValueError):
+        OverloadMonitor(100.0, 1.0, 0.1, 0.3)
+    with pytest.raises(ConfigError, match="leave_late_fraction"):
+        load_config([], ["runtime.overload.leave_late_fraction=0.5", "runtime.overload.enter_late_fraction=0.4"])
+    with pytest.raises(ConfigError, match="frame_stride"):
+        load_config([], ["runtime.overload.frame_stride=0"])
+
+
+def test_the_scheduler_sheds_the_view_planner_and_frames_while_overloaded_and_restores_them():
+    from types import SimpleNamespace
+
+    from slot_companion.runtime.overload import OverloadChange
+    from slot_companion.runtime.scheduler import ControlLoop
+
+    cfg = load_config([])
+    rates, strides, marks = [], [], []
+    pipeline = SimpleNamespace(set_view_rate_hz=rates.append)
+    counters = SimpleNamespace(overload_transitions=0)
+    loop = ControlLoop(cfg, pipeline, None, None, None, counters, lambda: 0.0, 0.0,
+                       mark=lambda name, **kw: marks.append((name, kw)))  # fmt: skip
+    loop.perception_worker = SimpleNamespace(set_frame_stride=strides.append)
+    loop._on_overload(OverloadChange(True, 0.42))
+    loop._on_overload(OverloadChange(False, 0.05))
+    o, hz = cfg.runtime.overload, cfg.runtime.view_planner_rate_hz
+    assert rates == [hz / o.view_rate_divisor, hz] and strides == [o.frame_stride, 1]
+    assert [n for n, _ in marks] == ["overload", "overload_cleared"] and marks[0][1]["late_fraction"] == 0.42
+    assert counters.overload_transitions == 2
+    loop.close()
