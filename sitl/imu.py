@@ -7,11 +7,15 @@ Randomness only from the ``numpy.random.Generator`` passed in.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from sitl.airframe import ImuSpec
+
+GYRO_RANGE_RAD_S = math.radians(2000.0)  # rad/s, a BMI088-class gyro's range
+ACCEL_RANGE_M_S2 = 16.0 * 9.80665  # m/s^2, its accelerometer's (16 g)
 
 
 @dataclass(frozen=True)
@@ -49,4 +53,7 @@ class Imu:
         gyro = np.asarray(omega_b_rad_s, dtype=float) + self.gyro_bias_rad_s
         gyro = gyro + s.gyro_noise_density_rad_s_rthz * rt * n[2]
         accel = f_b + self.accel_bias_m_s2 + s.accel_noise_density_m_s2_rthz * rt * n[3]
+        # a real sensor saturates at its range (the contact model's touchdown impulses read 40 g here)
+        gyro = np.clip(gyro, -GYRO_RANGE_RAD_S, GYRO_RANGE_RAD_S)
+        accel = np.clip(accel, -ACCEL_RANGE_M_S2, ACCEL_RANGE_M_S2)
         return ImuSample(float(t_s), gyro, accel)

@@ -21,7 +21,6 @@ CASES = [
     (["run", "--duration", "-1"], ["duration"]),
     (["run", *BAD_CONFIG], ["/nonexistent/overlay.yaml"]),
     (["run", *UNKNOWN_KEY], ["no_such_key"]),
-    (["run", "--set", "runtime.vision_estimator=vio"], ["vio"]),
     (["fly", "--scenario", "nonexistent"], ["nonexistent"]),
     (["fly", "--scenario", "/etc/passwd"], ["passwd"]),
     (["fly", "--duration", "0"], ["duration"]),

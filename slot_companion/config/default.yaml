@@ -181,8 +181,9 @@ runtime:
   view_planner_rate_hz: 10.0      # Hz [chosen: hand-set]
   low_level: sl_mpc               # sl_mpc | pampc (baseline) [paper: SL-MPC is the method]
   state_source: autopilot         # autopilot (MAVLink telemetry) | vision (VO) [chosen: VO is lost over white floor]
-  # vision_estimator [chosen: vo until the daemon forwards HIGHRES_IMU to the perception process; the
-  # lockstep evaluator feeds the SITL's IMU, and eval table2 flies on vio]
+  # vision_estimator [chosen: vo while the state comes from the autopilot (only its feature map is used); fly
+  # on vision with vio: in the daemon (HIGHRES_IMU forwarded to the perception process) a 10 s fly on ellipse
+  # had a VIO position error median 0.05-0.07 m against VO's 0.25 m; eval table2 flies on vio]
   vision_estimator: vo            # vo (RGB-D visual odometry) | vio (visual-inertial, needs the IMU) [chosen: see above]
   setpoint_type: attitude         # attitude (type_mask 7) | body_rate (type_mask 128) [chosen: hand-set]
   flight_altitude_m: 1.5          # m, takeoff and initial altitude [chosen: hand-set]
@@ -210,6 +211,8 @@ mavlink:
   target_component: 1             # [chosen: interface, PX4's]
   heartbeat_hz: 1.0               # Hz [chosen: interface, MAVLink's convention]
   setpoint_rate_hz: 100.0         # Hz [paper: the 100 Hz control loop]
+  imu_rate_hz: 250.0              # Hz, HIGHRES_IMU asked of the autopilot (SET_MESSAGE_INTERVAL) for the VIO when
+                                  # runtime.vision_estimator is vio [chosen: >= 200 Hz for preintegration; the SITL's IMU rate]
   gimbal_device_id: 0             # 0 = all gimbal devices of the manager [chosen: interface]
   connect_timeout_s: 10.0         # s [chosen: hand-set]
   signing_key_file: ""            # file of the 64-hex-digit signing key, mode 0600; "" = unsigned [chosen: interface]

@@ -331,6 +331,7 @@ class MavlinkConfig(_Section):
     target_component: Annotated[int, Field(ge=0, le=255)]
     heartbeat_hz: Pos
     setpoint_rate_hz: Pos
+    imu_rate_hz: Pos  # HIGHRES_IMU rate asked of the autopilot with runtime.vision_estimator: vio
     gimbal_device_id: Annotated[int, Field(ge=0, le=255)]
     connect_timeout_s: Pos
     signing_key_file: str  # path of the 64-hex-digit key, mode 0600; "" = unsigned. Never the key itself

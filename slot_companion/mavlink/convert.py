@@ -4,6 +4,7 @@ Telemetry (decoded pymavlink messages -> pieces of ``runtime.pipeline.VehicleSta
 - LOCAL_POSITION_NED: p_w = T p_ned, v_w = T v_ned (T: (x, y, z) -> (y, x, -z)).
 - ATTITUDE_QUATERNION: q (w, x, y, z) of R_NED^FRD -> q_wb of R_W^B = T R_NED^FRD T_FRD_FLU; rates FRD -> FLU.
 - ODOMETRY (frame LOCAL_NED, child BODY_FRD or LOCAL_NED): pose, velocity (rotated to the world), rates.
+- HIGHRES_IMU: time_usec (autopilot clock), gyro and specific force FRD -> FLU (the visual-inertial input).
 - GIMBAL_DEVICE_ATTITUDE_STATUS: camera attitude relative to the vehicle (FRD axes, or earth axes when
   the YAW_IN_EARTH_FRAME flag is set) -> joint angles (tilt positive down, pan positive left) and rates.
 
@@ -89,6 +90,28 @@ def attitude_quaternion(msg) -> tuple[np.ndarray, np.ndarray]:
     q = _unit_quat("ATTITUDE_QUATERNION q", (msg.q1, msg.q2, msg.q3, msg.q4), TelemetryRejected)
     w = _finite("ATTITUDE_QUATERNION rates", (msg.rollspeed, msg.pitchspeed, msg.yawspeed), TelemetryRejected)
     return quat_ned_frd_to_enu_flu(q), frd_to_flu(w)
+
+
+#: |gyro| and |specific force| beyond these are corrupt: above a 2000 deg/s gyro's and a 16 g accelerometer's range
+IMU_MAX_RATE_RAD_S = 40.0
+IMU_MAX_ACCEL_M_S2 = 20.0 * 9.80665
+
+
+class ImuReading(NamedTuple):
+    """One IMU reading, body FLU: ``t_s`` (s, autopilot clock as sent), gyro (rad/s), specific force (m/s^2)."""
+
+    t_s: float
+    gyro_rad_s: np.ndarray
+    accel_m_s2: np.ndarray
+
+
+def highres_imu(msg) -> ImuReading:
+    """HIGHRES_IMU -> :class:`ImuReading` (FRD -> FLU); non-finite or beyond a sensor's range is refused."""
+    g = _finite("HIGHRES_IMU gyro", (msg.xgyro, msg.ygyro, msg.zgyro), TelemetryRejected)
+    a = _finite("HIGHRES_IMU accel", (msg.xacc, msg.yacc, msg.zacc), TelemetryRejected)
+    if np.max(np.abs(g)) > IMU_MAX_RATE_RAD_S or np.max(np.abs(a)) > IMU_MAX_ACCEL_M_S2:
+        raise TelemetryRejected(f"HIGHRES_IMU beyond a sensor's range: gyro {g.tolist()}, accel {a.tolist()}")
+    return ImuReading(msg.time_usec * 1e-6, frd_to_flu(g), frd_to_flu(a))
 
 
 class Odometry(NamedTuple):

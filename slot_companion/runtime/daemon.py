@@ -59,6 +59,8 @@ class Counters:
     frames: int = 0
     frames_skipped: int = 0  # frames replaced by a newer one before a cycle took them
     frames_shed: int = 0  # frames not perceived while overloaded (runtime.overload.frame_stride)
+    imu_forwarded: int = 0  # HIGHRES_IMU readings given to the perception process (vision_estimator: vio)
+    imu_rejected: int = 0  # HIGHRES_IMU readings refused (not finite, beyond a sensor's range)
     frame_stalls: int = 0
     frame_errors: int = 0
     perception_restarts: int = 0  # perception processes that died and were started again
@@ -350,6 +352,8 @@ class CompanionDaemon:
                        asyncio.create_task(self.streamer.run(), name="setpoints")]  # fmt: skip
         if self.camera_url:
             self._tasks.append(asyncio.create_task(self.control.camera(), name="camera"))
+            if self.cfg.runtime.vision_estimator == "vio":
+                self._tasks.append(asyncio.create_task(self.control.imu(), name="imu"))
         if self.on_status is not None:
             self._tasks.append(asyncio.create_task(self._status_task(), name="status"))
         seq = sequencer_for(self)

@@ -32,6 +32,10 @@ from ..perception.feature_map import FeatureMap
 from ..perception.frames import Frame
 from ..perception.object_detector import ObjectPerception
 
+#: s, the VO starts only on a frame this close to the state it is given (the state carried back by its velocity:
+#: ~2 mm at 2 m/s^2 over 0.05 s); a perception process behind its camera waits for a fresher frame
+VO_START_MAX_GAP_S = 0.1
+
 
 @dataclass(frozen=True)
 class ObjectObservation:
@@ -73,13 +77,15 @@ class PerceptionStage:
         self.vio = VisualInertialOdometry.from_config(self.cfg) if self.cfg.runtime.vision_estimator == "vio" else None
         self._vo_started = False
 
-    def process(self, frame: Frame, pos_w_m: np.ndarray, q_wb: np.ndarray,
-                gimbal_rad: np.ndarray, imu=(), vel_w_m_s=None) -> PerceptionSnapshot:  # fmt: skip
+    def process(self, frame: Frame, pos_w_m: np.ndarray, q_wb: np.ndarray, gimbal_rad: np.ndarray, imu=(),
+                vel_w_m_s=None, state_t_s: float | None = None) -> PerceptionSnapshot:  # fmt: skip
         """Perceive ``frame`` taken with the vehicle at ``pos_w_m`` (m, world), attitude ``q_wb`` and gimbal
         joint angles ``gimbal_rad`` (the vehicle state at the frame; finite, checked by the caller).
         ``imu``: the IMU samples since the previous frame, up to this one (objects with ``t_s``,
         ``gyro_rad_s``, ``accel_m_s2``, body FLU), for ``vision_estimator: vio``; ``vel_w_m_s`` the
-        vehicle's velocity (m/s, world), which starts the VIO."""
+        vehicle's velocity (m/s, world), which starts the VIO at ``state_t_s``, the time of that state on the
+        frame clock (None: the frame's own; a perception process behind its camera gets a newer state than
+        the frame, and a VIO started at the frame's time with it started 1 m/s off through a takeoff)."""
         c0 = time.perf_counter()
         R_b_c = gimbal_rotation(gimbal_rad, self.axes)
         R_w_c = quat_to_rot(q_wb) @ R_b_c
@@ -94,7 +100,7 @@ class PerceptionStage:
         vo_est = None
         if frame.depth_mm is not None and self.vio is not None:
             try:
-                vo_est = self._vio_step(frame, pos_w_m, q_wb, R_b_c, imu, vel_w_m_s,
+                vo_est = self._vio_step(frame, pos_w_m, q_wb, R_b_c, imu, vel_w_m_s, state_t_s,
                                         () if meas is None else (meas.bbox_px,))  # fmt: skip
                 if vo_est is not None and not vo_est.lost and len(vo_est.points_w_m):
                     self.feature_map.insert(self._map_frame(vo_est, pos_w_m, R_w_c), frame.t_s)
@@ -104,10 +110,10 @@ class PerceptionStage:
         elif frame.depth_mm is not None:
             try:
                 if not self._vo_started:
-                    self.vo.reset(frame.t_s, pos_w_m, R_w_c)
-                    self._vo_started = True
-                vo_est = self.vo.step(frame, R_w_c, exclude_boxes=() if meas is None else (meas.bbox_px,))
-                if not vo_est.lost and len(vo_est.points_w_m):
+                    self._start_vo(frame, pos_w_m, R_w_c, vel_w_m_s, state_t_s)
+                if self._vo_started:
+                    vo_est = self.vo.step(frame, R_w_c, exclude_boxes=() if meas is None else (meas.bbox_px,))
+                if vo_est is not None and not vo_est.lost and len(vo_est.points_w_m):
                     self.feature_map.insert(self._map_frame(vo_est, pos_w_m, R_w_c), frame.t_s)
             except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
                 errors += 1
@@ -135,14 +141,29 @@ class PerceptionStage:
             pts = pos_w_m + ((pts - est.p_w_m) @ est.R_w_c) @ R_w_c.T
         return pts
 
-    def _vio_step(self, frame, pos_w_m, q_wb, R_b_c, imu, vel_w_m_s, boxes) -> VoEstimate | None:
-        """Feed the IMU samples then the frame to the VIO (started at the first frame from the given state);
-        its estimate as a :class:`VoEstimate` of the camera (eq. (2): camera position = body position)."""
+    def _start_vo(self, frame, pos_w_m, R_w_c, vel_w_m_s, state_t_s) -> None:
+        """Start the VO at ``frame`` from the given state, carried back to the frame's time by its velocity (at
+        most ``VO_START_MAX_GAP_S``; a frame further from the state waits for a fresher one)."""
+        p = np.asarray(pos_w_m, float)
+        if state_t_s is not None:
+            gap = float(state_t_s) - float(frame.t_s)
+            if abs(gap) > VO_START_MAX_GAP_S:
+                return
+            if vel_w_m_s is not None:
+                p = p - np.asarray(vel_w_m_s, float) * gap
+        self.vo.reset(frame.t_s, p, R_w_c)
+        self._vo_started = True
+
+    def _vio_step(self, frame, pos_w_m, q_wb, R_b_c, imu, vel_w_m_s, state_t_s, boxes) -> VoEstimate | None:
+        """Feed the IMU samples then the frame to the VIO (started at the first frame from the given state, at
+        the state's time); its estimate as a :class:`VoEstimate` of the camera (eq. (2): camera position = body
+        position)."""
         vio = self.vio
         if not vio.initialized:
             v0 = np.zeros(3) if vel_w_m_s is None else np.asarray(vel_w_m_s, float)
-            vio.initialize(frame.t_s, pos_w_m, q_wb, v0)
-            imu = [s_ for s_ in imu if s_.t_s > frame.t_s]  # samples before the start are not the VIO's
+            t0 = frame.t_s if state_t_s is None else max(float(frame.t_s), float(state_t_s))
+            vio.initialize(t0, pos_w_m, q_wb, v0)
+            imu = [s_ for s_ in imu if s_.t_s > t0]  # samples before the start are not the VIO's
         for s_ in imu:
             vio.imu(s_.t_s, s_.gyro_rad_s, s_.accel_m_s2)
         est = vio.frame(frame, R_b_c, exclude_boxes=boxes)

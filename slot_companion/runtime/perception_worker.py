@@ -6,11 +6,13 @@ of the control process the control cycle took median 5.6 ms, p99 10.4 ms (percep
 with perception in a process, 4.5 ms, p99 8.1 ms (perception 8.5 ms); 4.4 ms, p99 5.8 ms without
 perception (docs/results/realtime.md).
 
-The parent shares the newest vehicle state (position, attitude, gimbal angles; world ENU, body FLU) in a
-small shared array; the child (``_main``) builds a :class:`~.perception_stage.PerceptionStage` from the
-configuration, opens the camera URL, and for each frame sends ``("snapshot", PerceptionSnapshot)`` through
-a pipe, or ``("stalled" | "corrupt" | "closed", text)``; with a frame stride k > 1 (overload) it perceives
-every k-th frame only and says ``("shed", "")`` for the others. Snapshots carry the frame's own clock; the parent
+The parent shares the newest vehicle state (position, attitude, gimbal angles, velocity; world ENU, body
+FLU) in a small shared array, and with ``runtime.vision_estimator: vio`` the autopilot's IMU readings in a
+shared ring (:class:`ImuRing`, on the frames' clock; the parent never blocks on it). The child (``_main``)
+builds a :class:`~.perception_stage.PerceptionStage` from the configuration, opens the camera URL, and for
+each frame (with the IMU readings up to its time) sends ``("snapshot", PerceptionSnapshot)`` through a pipe,
+or ``("stalled" | "corrupt" | "closed", text)``; with a frame stride k > 1 (overload) it perceives every
+k-th frame only and says ``("shed", "")`` for the others. Snapshots carry the frame's own clock; the parent
 maps them to its own (:meth:`ControlLoop.camera`).
 """
 
@@ -22,19 +24,54 @@ import time
 
 import numpy as np
 
+from ..mavlink.convert import ImuReading
+
 STATE_WAIT_S = 0.05  # s the child waits for a first vehicle state before dropping a frame
+IMU_RING = 1024  # IMU readings (4 s at 250 Hz) the child may fall behind before the oldest are lost
+IMU_PENDING_MAX = 2 * IMU_RING  # readings kept for frames to come (a stalled camera): the oldest go first
+
+
+class ImuRing:
+    """IMU readings from the parent to the perception process: a shared ring of ``size`` rows
+    [t_s, gyro FLU (3), specific force FLU (3)] and the count of rows ever written. The writer never waits
+    for the reader; a reader more than ``size`` rows behind loses the oldest (counted by :meth:`read`)."""
+
+    WIDTH = 7
+
+    def __init__(self, ctx, size: int = IMU_RING) -> None:
+        self.size = int(size)
+        self._rows = ctx.Array("d", self.size * self.WIDTH, lock=False)
+        self._count = ctx.Value("q", 0)
+
+    def push(self, reading: ImuReading) -> None:
+        row = [float(reading.t_s), *map(float, reading.gyro_rad_s), *map(float, reading.accel_m_s2)]
+        with self._count.get_lock():
+            i = (self._count.value % self.size) * self.WIDTH
+            self._rows[i:i + self.WIDTH] = row
+            self._count.value += 1
+
+    def read(self, since: int) -> tuple[list[ImuReading], int, int]:
+        """The readings written after the first ``since``: (readings oldest first, the new count, readings lost)."""
+        with self._count.get_lock():
+            n = self._count.value
+            first = max(since, n - self.size)
+            rows = [self._rows[(k % self.size) * self.WIDTH:(k % self.size + 1) * self.WIDTH] for k in range(first, n)]
+        out = [ImuReading(r[0], np.array(r[1:4]), np.array(r[4:7])) for r in rows]
+        return out, n, first - since
 
 
 class PerceptionProcess:
     def __init__(self, config, camera_url: str) -> None:
         ctx = mp.get_context("spawn")  # a fresh interpreter: no threads or sockets of the parent inherited
         self.n_g = config.gimbal.n_g
-        self._state = ctx.Array("d", 1 + 3 + 4 + self.n_g)  # valid flag, pos, q_wb, gimbal angles
+        # valid flag, pos, q_wb, gimbal angles, velocity, the state's time on the frames' clock (NaN: unknown)
+        self._state = ctx.Array("d", 1 + 3 + 4 + self.n_g + 3 + 1)
+        self.imu = ImuRing(ctx)
         self._recv, send = ctx.Pipe(duplex=False)
         self._stop = ctx.Event()
         self._stride = ctx.Value("i", 1)  # perceive every k-th frame (k > 1 while overloaded)
-        self.proc = ctx.Process(target=_main, args=(config, camera_url, self._state, send, self._stop, self._stride),
-                                name="slot-perception", daemon=True)  # fmt: skip
+        self.proc = ctx.Process(target=_main, name="slot-perception", daemon=True,
+                                args=(config, camera_url, self._state, send, self._stop, self._stride, self.imu))
         self._send_end = send
 
     def start(self) -> None:
@@ -44,10 +81,11 @@ class PerceptionProcess:
     def fileno(self) -> int:
         return self._recv.fileno()
 
-    def set_state(self, pos_w_m, q_wb, gimbal_rad) -> None:
-        """The vehicle state the next frame is perceived with (ignored unless finite)."""
-        v = np.concatenate([[1.0], pos_w_m, q_wb, gimbal_rad]).astype(float)
-        if v.shape[0] != len(self._state) or not np.all(np.isfinite(v)):
+    def set_state(self, pos_w_m, q_wb, gimbal_rad, vel_w_m_s=(0.0, 0.0, 0.0), t_s: float = math.nan) -> None:
+        """The vehicle state the next frame is perceived with (ignored unless finite), and its time ``t_s`` on the
+        frames' clock (NaN when unknown): the child may be behind its camera, and starts the VO / VIO with it."""
+        v = np.concatenate([[1.0], pos_w_m, q_wb, gimbal_rad, vel_w_m_s, [t_s]]).astype(float)
+        if v.shape[0] != len(self._state) or not np.all(np.isfinite(v[:-1])):
             return
         with self._state.get_lock():
             self._state[:] = v.tolist()
@@ -72,7 +110,7 @@ class PerceptionProcess:
         self._recv.close()
 
 
-def _main(config, camera_url: str, state, send, stop, stride) -> None:
+def _main(config, camera_url: str, state, send, stop, stride, imu: ImuRing) -> None:
     """The child: camera -> perception stage -> snapshots to the parent, until ``stop`` or the parent is gone."""
     from ..perception.frames import FrameCorrupt, FrameSourceClosed, FrameStalled, Intrinsics
     from ..perception.sources import open_frame_source
@@ -82,7 +120,8 @@ def _main(config, camera_url: str, state, send, stop, stride) -> None:
     stage = PerceptionStage(config)
     source = open_frame_source(camera_url, Intrinsics.from_config(config.camera),
                                timeout_s=config.perception.frame_timeout_s)  # fmt: skip
-    n_read = 0
+    n_read = imu_seen = imu_lost = 0
+    pending: list[ImuReading] = []  # IMU readings for the frames to come
     try:
         while not stop.is_set():
             try:
@@ -111,7 +150,20 @@ def _main(config, camera_url: str, state, send, stop, stride) -> None:
             if s[0] != 1.0 or not math.isfinite(frame.t_s):
                 send.send(("no_state", ""))
                 continue
-            snap = stage.process(frame, s[1:4], s[4:8], s[8:8 + n_g])
+            new, imu_seen, lost = imu.read(imu_seen)
+            pending += new
+            imu_lost += lost + max(0, len(pending) - IMU_PENDING_MAX)
+            pending = pending[-IMU_PENDING_MAX:]
+            k = next((i for i, r in enumerate(pending) if r.t_s > frame.t_s), len(pending))
+            upto, pending = pending[:k], pending[k:]
+            state_t = float(s[11 + n_g]) if math.isfinite(s[11 + n_g]) else None
+            started = stage.vio is not None and stage.vio.initialized
+            snap = stage.process(frame, s[1:4], s[4:8], s[8:8 + n_g], imu=upto, vel_w_m_s=s[8 + n_g:11 + n_g],
+                                 state_t_s=state_t)  # fmt: skip
+            if stage.vio is not None and not started and stage.vio.initialized and state_t is not None:
+                pending = [r for r in pending if r.t_s > state_t]  # before the VIO's start
+            if stage.vio is not None:
+                snap.info.update(imu_samples=len(upto), imu_lost=imu_lost)
             send.send(("snapshot", snap))
     except (BrokenPipeError, EOFError, KeyboardInterrupt):
         pass  # the parent is gone or stopping

@@ -36,6 +36,7 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
+from ..mavlink import convert
 from ..mavlink.vision_messages import vo_messages
 from .flight_log import jsonable
 from .overload import OverloadChange, OverloadMonitor
@@ -107,6 +108,38 @@ class ControlLoop:
                 await loop.run_in_executor(None, worker.close)
             await asyncio.sleep(PERCEPTION_RESTART_S)
 
+    def _on_frame_clock(self, t_local_s: float) -> float:
+        """A time of ours on the frames' clock (the autopilot's for SITL frames, through TIMESYNC); NaN before
+        TIMESYNC has answered."""
+        if self.frame_clock == "local":
+            return t_local_s
+        off = self.link.clock_offset_s
+        return math.nan if off is None else t_local_s + off
+
+    async def imu(self) -> None:
+        """``runtime.vision_estimator: vio``: each HIGHRES_IMU of the autopilot, on the frames' clock (the autopilot's
+        own for SITL frames, ours through TIMESYNC for the others), into the perception process's IMU ring
+        (never blocking); refused readings are counted (``imu_rejected``)."""
+        sub = self.link.subscribe(("HIGHRES_IMU",), maxsize=1024)
+        c = self.counters
+        try:
+            while True:
+                msg = await sub.queue.get()
+                try:
+                    r = convert.highres_imu(msg)
+                except convert.TelemetryRejected as exc:
+                    c.imu_rejected += 1
+                    if c.imu_rejected <= 3:
+                        log.warning("IMU reading refused: %s", exc)
+                    continue
+                if self.frame_clock == "local":
+                    r = r._replace(t_s=autopilot_time_to_local(self.link, r.t_s, self.clock(), max_early_s=1.0))
+                if self.perception_worker is not None:
+                    self.perception_worker.imu.push(r)
+                    c.imu_forwarded += 1
+        finally:
+            sub.close()
+
     def _on_perception(self, kind: str, payload) -> None:
         """A message of the perception process, in the event loop: a snapshot (frame clock -> ours) or a
         camera problem (counted)."""
@@ -158,7 +191,8 @@ class ControlLoop:
                 self.snapshots.clear()
                 state = self.telemetry.vehicle_state()
                 if state is not None and self.perception_worker is not None:
-                    self.perception_worker.set_state(state.pos_w_m, state.q_wb, state.gimbal_angles_rad)
+                    self.perception_worker.set_state(state.pos_w_m, state.q_wb, state.gimbal_angles_rad,
+                                                     state.vel_w_m_s, self._on_frame_clock(state.t_s))  # fmt: skip
                 t_plan = now + self.cfg.runtime.solve_time_s  # the instant this cycle's output reaches the wire
                 ages = None
                 if state is not None:

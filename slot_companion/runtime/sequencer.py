@@ -76,14 +76,17 @@ class _Sequencer:
         d = self.d
         self._rates_for_reboots = d.telemetry.reboots
         rate = self.cfg.runtime.control_rate_hz
-        for msg_id, hz, needed in (
+        rates = [
             (mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, rate, True),
             (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate, True),
             (mav.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS, min(rate, 50.0), False),
             (mav.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS, 5.0, False),
             (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0, False),
             (mav.MAVLINK_MSG_ID_HEARTBEAT, _d.HEARTBEAT_RATE_HZ, False),
-        ):
+        ]
+        if self.cfg.runtime.vision_estimator == "vio":  # the visual-inertial estimator's IMU
+            rates.append((mav.MAVLINK_MSG_ID_HIGHRES_IMU, self.cfg.mavlink.imu_rate_hz, True))
+        for msg_id, hz, needed in rates:
             try:
                 await d.link.set_message_interval(msg_id, hz)
             except LinkError as exc:

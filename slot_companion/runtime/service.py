@@ -62,9 +62,6 @@ async def serve(
     from ..perception.frames import Intrinsics
     from ..perception.sources import open_frame_source
 
-    if config.runtime.vision_estimator == "vio":
-        raise ValueError("runtime.vision_estimator: vio needs the IMU in the perception process, which the daemon "
-                         "does not forward yet (eval feeds the SITL's IMU); use vo")
     link = MavlinkLink.from_config(config.mavlink, url)  # bad URLs and keys fail here, before any work
     if camera_url == "none":
         camera_url = None

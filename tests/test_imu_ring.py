@@ -1,0 +1,49 @@
+"""The IMU path of the daemon's perception process: HIGHRES_IMU decoded (FRD -> FLU, corrupt refused) and the
+shared ring that carries the readings to the perception process without ever blocking the writer."""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from slot_companion.mavlink.convert import ImuReading, TelemetryRejected, highres_imu
+from slot_companion.runtime.perception_worker import ImuRing
+
+
+def _msg(t_us=4_000_000, gyro=(0.1, 0.2, 0.3), acc=(0.5, -0.25, -9.81)):
+    return SimpleNamespace(time_usec=t_us, xgyro=gyro[0], ygyro=gyro[1], zgyro=gyro[2],
+                           xacc=acc[0], yacc=acc[1], zacc=acc[2])  # fmt: skip
+
+
+def test_highres_imu_is_flu_and_corrupt_readings_are_refused():
+    r = highres_imu(_msg())
+    assert r.t_s == 4.0
+    np.testing.assert_allclose(r.gyro_rad_s, [0.1, -0.2, -0.3])  # FRD -> FLU: y, z flip
+    np.testing.assert_allclose(r.accel_m_s2, [0.5, 0.25, 9.81])  # level at rest: +g up the body z
+    for bad in (_msg(gyro=(math.nan, 0, 0)), _msg(acc=(0, math.inf, 0)), _msg(gyro=(0, 0, 50.0)),
+                _msg(acc=(0, 0, -200.0))):  # fmt: skip
+        with pytest.raises(TelemetryRejected):
+            highres_imu(bad)
+
+
+def _r(i: int) -> ImuReading:
+    return ImuReading(i * 0.004, np.array([i, 0.0, 0.0]), np.array([0.0, 0.0, 9.81 + i]))
+
+
+def test_the_ring_hands_over_every_reading_in_order_and_counts_what_an_overrun_loses():
+    ring = ImuRing(mp.get_context("spawn"), size=8)
+    for i in range(5):
+        ring.push(_r(i))
+    got, seen, lost = ring.read(0)
+    assert [g.t_s for g in got] == [i * 0.004 for i in range(5)] and seen == 5 and lost == 0
+    np.testing.assert_array_equal(got[3].gyro_rad_s, [3.0, 0.0, 0.0])
+    assert ring.read(seen) == ([], 5, 0)  # nothing new
+    for i in range(5, 25):  # 20 more into 8 rows: the reader, 20 behind, loses the 12 oldest
+        ring.push(_r(i))
+    got, seen, lost = ring.read(seen)
+    assert [round(g.t_s / 0.004) for g in got] == list(range(17, 25)) and seen == 25 and lost == 12
+    np.testing.assert_array_equal(got[-1].accel_m_s2, [0.0, 0.0, 9.81 + 24])

@@ -1,0 +1,64 @@
+"""The visual-inertial estimator in the daemon, end to end: ``fly`` on ``ellipse`` with
+``runtime.vision_estimator: vio``. The companion asks the SITL for HIGHRES_IMU at ``mavlink.imu_rate_hz``, forwards
+each reading to its perception process (on the frames' clock), and the VIO there runs on the frames and those
+readings. Judged against the SITL's ground truth, which the companion never reads."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gcs_pilot import read_tlog
+from test_faults_in_flight import SimTime, ground_truth
+
+from slot_companion.config import load_config
+from slot_companion.evaluation.sitl_mission import fly
+from slot_companion.runtime.flight_log import read_flight_log
+
+
+@pytest.mark.slow
+def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tmp_path):
+    cfg = load_config([], ["runtime.vision_estimator=vio"])
+    result, s = fly(cfg, scenario="ellipse", duration_s=10.0, seed=0, log_dir=str(tmp_path))
+    assert result.status == "completed", (result.status, result.reason)
+    c = result.counters
+    wall = s["wall_s"]
+    report = {"imu_forwarded": c["imu_forwarded"], "imu_rejected": c["imu_rejected"], "wall_s": wall}
+    # asked for 250 Hz: the readings arrive at that rate over the whole session (connect to disarm)
+    assert c["imu_forwarded"] > 0.8 * cfg.mavlink.imu_rate_hz * (wall - 5.0) and c["imu_rejected"] == 0, report
+    log_path = Path(s["flight_log"])
+    _, records = read_flight_log(log_path)
+    cycles = [r for r in records if r.get("kind") == "cycle" and "status" in r]
+    frames = [r["status"]["frame"] for r in cycles if r["status"].get("frame")]
+    per_frame = np.asarray([f.get("imu_samples", 0) for f in frames])
+    report["imu_per_frame_median"] = float(np.median(per_frame))
+    report["imu_lost"] = int(max(f.get("imu_lost", 0) for f in frames))
+    # 250 Hz over 30 frames a second: ~8 readings per perceived frame
+    assert 5 <= np.median(per_frame) <= 12 and report["imu_lost"] == 0, report
+    # the VIO's position against the ground truth, at the estimate's own time (sim clock through the .tlog)
+    sim = SimTime(read_tlog(log_path.with_suffix(".tlog")))
+    samples, _ = ground_truth(s["ground_truth_log"])
+    gt_t = np.asarray([r["t_s"] for r in samples])
+    gt_p = np.asarray([r["pos_w_m"] for r in samples])
+    errs, lost = [], 0
+    for r in cycles:
+        vo = r["status"].get("vo")
+        if not vo or r["status"].get("mode") != "track":
+            continue
+        if vo["lost"]:
+            lost += 1
+            continue
+        t_rel = r["t_s"] + (vo["t_s"] - r["status"]["t_s"])  # the estimate's time, on the daemon's relative clock
+        t_sim = float(sim.of_daemon(t_rel))
+        truth = np.array([np.interp(t_sim, gt_t, gt_p[:, k]) for k in range(3)])
+        errs.append(np.linalg.norm(np.asarray(vo["p_w_m"]) - truth))
+    errs = np.asarray(errs)
+    report.update(vio_cycles=len(errs), vio_lost_cycles=lost, vio_error_median_m=round(float(np.median(errs)), 4),
+                  vio_error_max_m=round(float(np.max(errs)), 4))  # fmt: skip
+    print("vio in the daemon:", report)
+    # measured (2 runs): 411-417 cycles with an estimate, lost in 28-30 % of the tracking cycles (the ellipse
+    # floor is poor in corners: the VIO bridges on the IMU), error median 0.053-0.070 m, max 0.117-0.127 m; with
+    # the VIO started at the frame's time from a newer state (the perception process behind its camera), 0.86 m
+    assert len(errs) > 300 and lost < len(errs), report
+    assert report["vio_error_median_m"] < 0.12 and report["vio_error_max_m"] < 0.3, report
