@@ -70,13 +70,18 @@ def test_the_pilot_hands_over_takes_back_and_the_service_stops(tmp_path):
         pilot.set_mode("OFFBOARD")
         pilot.pump(3.0)
         assert comp.poll() is None
+        z_stop = pilot.z_up_m
         comp.send_signal(signal.SIGTERM)
         out, _ = comp.communicate(timeout=30)
         rc = comp.returncode
         pilot.pump(2.0)
-        # still flying (OT-MPC's altitude floor is 0.8 m): the service neither landed nor dropped the vehicle
-        flying = pilot.armed and pilot.landed_state == mav.MAV_LANDED_STATE_IN_AIR and pilot.z_up_m > 0.6
-        assert flying, (pilot.armed, pilot.landed_state, pilot.z_up_m)
+        # still flying where it was: the service neither landed nor dropped the vehicle (OT-MPC's soft altitude floor,
+        # 0.8 m, let it track as low as 0.59 m, so the height is judged against the one at SIGTERM: measured changes
+        # of -0.001 and +0.009 m with the hand-back on holds; +0.001 and -0.030 m without it, where two CI runs
+        # ended at 0.58-0.60 m against an absolute 0.6 m)
+        flying = pilot.armed and pilot.landed_state == mav.MAV_LANDED_STATE_IN_AIR and pilot.z_up_m > 0.3
+        print(f"height at SIGTERM {z_stop:.3f} m, 2 s later {pilot.z_up_m:.3f} m")
+        assert flying and abs(pilot.z_up_m - z_stop) < 0.15, (pilot.armed, pilot.landed_state, z_stop, pilot.z_up_m)
         pilot.land()
     finally:
         if comp.poll() is None:
