@@ -119,10 +119,10 @@ def ground_truth(path: Path) -> tuple[list[dict], list[dict]]:
     return samples, events
 
 
-def fault_window(events: list[dict], kind: str) -> tuple[float, float]:
-    """(start, end) sim s of the fault of ``kind`` as it took effect (end = inf if it never ended)."""
-    start = next(e["t_s"] for e in events if e["kind"] == kind and e["event"] == "start")
-    end = next((e["t_s"] for e in events if e["kind"] == kind and e["event"] == "end"), math.inf)
+def fault_window(events: list[dict], kind: str, n: int = 0) -> tuple[float, float]:
+    """(start, end) sim s of the ``n``-th fault of ``kind`` as it took effect (end = inf if it never ended)."""
+    start = [e["t_s"] for e in events if e["kind"] == kind and e["event"] == "start"][n]
+    end = next((e["t_s"] for e in events if e["kind"] == kind and e["event"] == "end" and e["t_s"] >= start), math.inf)
     return start, end
 
 
@@ -361,6 +361,7 @@ AUTO_FAULTS = (
     "telemetry_nan@19+0.3",  # NaN, inf, 1e9 in turn in every state message, 0.3 s < failsafe.state_timeout_s
     "imu_dropout@20.5+2",  # the daemon does not use HIGHRES_IMU
     "object_leaves@26+4:distance_m=10,speed_m_s=5",  # 2 s out to 10 m (beyond the 9 m depth range), 2 s back
+    "camera_stall@39+3",  # 3 s > lost_timeout_s: no frame, so no detection and no VO: lost, hold and look, resume
 )
 AUTO_DURATION_S = 44.0  # s tracking in OFFBOARD (to ~47 s sim: a whole search sweep after the dash), then land
 #: s from the object being well inside the image again (after a camera / occlusion fault) to a fused detection
@@ -555,6 +556,22 @@ def _check_auto_flight(cfg, result, f: FlightView, bursts, report: dict) -> None
     if len(hold) > 10:
         report["leaves_hold_drift_m"] = round(float(np.max(np.linalg.norm(hold - hold[0], axis=1))), 3)
         assert report["leaves_hold_drift_m"] < 0.3
+    # camera stall (3 s > lost_timeout_s): no frame at all, so neither detection nor VO; lost after lost_timeout_s
+    # from the last detection; the vehicle holds (braked, then still); tracks again once frames come back
+    q0, q1 = fault_window(f.events, "camera_stall", 1)
+    assert c["frame_stalls"] >= 2
+    assert not [t for t in fused if q0 + 0.3 < t < q1], "a detection fused while the camera was stalled"
+    last = fused[fused < q0]
+    t_lost = next(t for r, t in zip(f.cycles, f.cycle_t) if t >= q0 and (r.get("status") or {}).get("mode") == "lost")
+    report["stall3_lost_after_last_detection_s"] = round(t_lost - float(last[-1]), 2)
+    assert t_lost - float(last[-1]) < cfg.object_estimator.lost_timeout_s + 0.5 and t_lost < q1
+    # (lost 2.1 s into the 3 s stall, so the hold is still braking when the frames come back: from 0.5 s after
+    # the loss to the stall's end it moved 0.296 m in one run; bounded at 0.5 m, braking included)
+    hold = f.positions(t_lost + 0.5, q1)
+    assert len(hold) >= 10, (t_lost, q1)
+    report["stall3_hold_drift_m"] = round(float(np.max(np.linalg.norm(hold - hold[0], axis=1))), 3)
+    assert report["stall3_hold_drift_m"] < 0.5
+    resumed["camera_stall_3s"] = f.resumed(q1)
     # resumption after the camera and occlusion faults, where the object was in view to resume on
     report["resumed_s"] = {k: (None if v is None else [round(x, 2) for x in v]) for k, v in resumed.items()}
     checked = {k: v for k, v in resumed.items() if v is not None}
