@@ -34,8 +34,9 @@ def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tm
     per_frame = np.asarray([f.get("imu_samples", 0) for f in frames])
     report["imu_per_frame_median"] = float(np.median(per_frame))
     report["imu_lost"] = int(max(f.get("imu_lost", 0) for f in frames))
-    # 250 Hz over 30 frames a second: ~8 readings per perceived frame
-    assert 5 <= np.median(per_frame) <= 12 and report["imu_lost"] == 0, report
+    # every reading reaches the VIO: 250 Hz over 30 frames a second is ~8 per perceived frame, 16-17 while an
+    # overload sheds every 2nd frame (runtime.overload.frame_stride; a CI run was overloaded throughout)
+    assert 5 <= np.median(per_frame) <= 12 * cfg.runtime.overload.frame_stride and report["imu_lost"] == 0, report
     # the VIO's position against the ground truth, at the estimate's own time (sim clock through the .tlog)
     sim = SimTime(read_tlog(log_path.with_suffix(".tlog")))
     samples, _ = ground_truth(s["ground_truth_log"])
