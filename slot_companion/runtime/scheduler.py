@@ -16,6 +16,9 @@
   VISION_POSITION_ESTIMATE.
 - The view planner in its own slot: after a control cycle, in the same worker, when the time left before
   the next tick exceeds ``view_planner.time_budget_s`` (:meth:`ControlLoop._schedule_view_slot`).
+- With ``runtime.vision_estimator: vio``: each HIGHRES_IMU (at ``mavlink.imu_rate_hz``) on the frames' clock into the
+  perception process's IMU ring (:meth:`ControlLoop.imu`); the shared vehicle state carries its own time on
+  that clock, so that a perception process behind its camera starts the VO / VIO from the state at its time.
 - Overload (:mod:`.overload`): each tick that finds the worker busy or wakes more than half a period late
   is late; too many late ticks in a window and the loop sheds work in a defined way (the view planner at
   1 / ``runtime.overload.view_rate_divisor`` of its rate, perception on every ``frame_stride``-th frame)
