@@ -92,8 +92,9 @@ def attitude_quaternion(msg) -> tuple[np.ndarray, np.ndarray]:
     return quat_ned_frd_to_enu_flu(q), frd_to_flu(w)
 
 
-#: |gyro| and |specific force| beyond these are corrupt: above a 2000 deg/s gyro's and a 16 g accelerometer's range
-IMU_MAX_RATE_RAD_S = 40.0
+#: |body rate| (gyro, or the attitude estimate's rates) and |specific force| beyond these are corrupt: above a
+#: 2000 deg/s gyro's and a 16 g accelerometer's range
+MAX_RATE_RAD_S = 40.0
 IMU_MAX_ACCEL_M_S2 = 20.0 * 9.80665
 
 
@@ -109,7 +110,7 @@ def highres_imu(msg) -> ImuReading:
     """HIGHRES_IMU -> :class:`ImuReading` (FRD -> FLU); non-finite or beyond a sensor's range is refused."""
     g = _finite("HIGHRES_IMU gyro", (msg.xgyro, msg.ygyro, msg.zgyro), TelemetryRejected)
     a = _finite("HIGHRES_IMU accel", (msg.xacc, msg.yacc, msg.zacc), TelemetryRejected)
-    if np.max(np.abs(g)) > IMU_MAX_RATE_RAD_S or np.max(np.abs(a)) > IMU_MAX_ACCEL_M_S2:
+    if np.max(np.abs(g)) > MAX_RATE_RAD_S or np.max(np.abs(a)) > IMU_MAX_ACCEL_M_S2:
         raise TelemetryRejected(f"HIGHRES_IMU beyond a sensor's range: gyro {g.tolist()}, accel {a.tolist()}")
     return ImuReading(msg.time_usec * 1e-6, frd_to_flu(g), frd_to_flu(a))
 

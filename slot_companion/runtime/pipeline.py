@@ -477,6 +477,6 @@ class Pipeline:
 def _plan_status(res: PlanResult) -> dict:
     out = {"status": res.status.value, "solve_ms": _f(res.solve_time_s * 1e3), "iterations": int(res.iterations),
            "message": res.message if res.status is not PlanStatus.OK else ""}  # fmt: skip
-    if res.extras.get("relaxed_bounds"):
-        out["relaxed_bounds"] = int(res.extras["relaxed_bounds"])
+    if "elastic_violation" in res.extras:  # an elastic QP step: the state bounds' slack sum
+        out["elastic_violation"] = _f(res.extras["elastic_violation"])
     return out

@@ -10,8 +10,8 @@
   (``reboots`` counts them; the sequencer re-reads the autopilot's parameters then).
 - Values no vehicle can have are refused like non-finite ones (counted in ``rejected``; the last good
   sample stays, and ages): a position beyond ``MAX_ABS_POSITION_M`` from the local origin, a speed above
-  ``MAX_SPEED_M_S``, a body rate above ``MAX_RATE_RAD_S`` (a corrupted or absurd message must not become the
-  vehicle state: it would move the hold setpoints, trip the geofence or seed the MPC).
+  ``MAX_SPEED_M_S``, a body rate above ``convert.MAX_RATE_RAD_S`` (a corrupted or absurd message must not
+  become the vehicle state: it would move the hold setpoints, trip the geofence or seed the MPC).
 
 :func:`predict_state` carries a state forward by its age plus the expected solve time before it seeds
 the MPC (constant velocity and body rates). Frames: world ENU, body FLU (NED/FRD only in ``mavlink``).
@@ -36,7 +36,6 @@ TELEMETRY = ("HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "GIMBAL_D
 REBOOT_STEP_S = 1.0  # s, time_boot_ms going back by more than this is a reboot
 MAX_PREDICT_S = 0.1  # s, a state is never predicted further than this (an older one is stale anyway)
 MAX_SPEED_M_S = 100.0  # m/s, a faster velocity in telemetry is corrupt [chosen: 3x a racing quadrotor]
-MAX_RATE_RAD_S = 40.0  # rad/s, a faster body rate is corrupt [chosen: above a 2000 deg/s gyro's range]
 
 
 def _plausible(name: str, values: np.ndarray, bound: float, unit: str) -> np.ndarray:
@@ -110,7 +109,7 @@ class Telemetry:
                 self.pos = (self._stamp(msg.time_boot_ms, now), now, p, v)
             elif name == "ATTITUDE_QUATERNION":
                 q, w = convert.attitude_quaternion(msg)
-                _plausible("ATTITUDE_QUATERNION rates", w, MAX_RATE_RAD_S, "rad/s")
+                _plausible("ATTITUDE_QUATERNION rates", w, convert.MAX_RATE_RAD_S, "rad/s")
                 self.att = (self._stamp(msg.time_boot_ms, now), now, q, w)
             elif name == "GIMBAL_DEVICE_ATTITUDE_STATUS":
                 q_wb = self.att[2] if self.att is not None else None
