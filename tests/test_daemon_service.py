@@ -1,25 +1,23 @@
 """The daemon against the in-process SITL (auto mode, named explicitly) with scripted pipelines: the thrust map
-learns a hover thrust 10 % off its seed, the gimbal is watched and released, a hung solver starves the systemd
-watchdog, and lax offboard-loss parameters are refused before arming."""
+learns a hover thrust 10 % off its seed, the gimbal is watched and released, and lax offboard-loss parameters are
+refused before arming. (A hung solver: tests/test_process_faults.py.)"""
 
 from __future__ import annotations
 
 import asyncio
 import math
 import socket
-import threading
 import time
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
-from test_daemon import _notify_socket
 
 from sitl.runner import RunnerOptions, start_in_thread
 from slot_companion.config import load_config
 from slot_companion.geometry import euler_to_quat, quat_to_euler
 from slot_companion.mavlink.link import MavlinkLink
-from slot_companion.runtime.daemon import CompanionDaemon, SystemdNotifier
+from slot_companion.runtime.daemon import CompanionDaemon
 from slot_companion.runtime.flight_log import FlightLog
 from slot_companion.runtime.mission import Mission
 from slot_companion.runtime.pipeline import CycleOutputs, Setpoint
@@ -28,16 +26,13 @@ from slot_companion.runtime.pipeline import CycleOutputs, Setpoint
 class AltitudeHold:
     """Level attitude, collective thrust from a PD on altitude through the model's hover thrust (the config's)."""
 
-    def __init__(self, cfg, z_ref_m: float, hang: threading.Event | None = None,
-                 release: threading.Event | None = None) -> None:  # fmt: skip
-        self.cfg, self.z_ref, self.hang, self.release = cfg, z_ref_m, hang, release
+    def __init__(self, cfg, z_ref_m: float) -> None:
+        self.cfg, self.z_ref = cfg, z_ref_m
 
     def reset(self) -> None:
         pass
 
     def step(self, inputs):
-        if self.hang is not None and self.hang.is_set():
-            self.release.wait(60.0)  # a solver that does not return (until the test ends)
         v = inputs.vehicle
         n_g = self.cfg.gimbal.n_g
         if v is None:
@@ -50,7 +45,7 @@ class AltitudeHold:
         return CycleOutputs(sp, {"mode": "track", "supervisor": {"consecutive_failures": 0}})
 
 
-async def _session(tmp_path, pipeline, duration_s, *, during=None, params=None, notifier=None, extra=()):
+async def _session(tmp_path, pipeline, duration_s, *, during=None, params=None, extra=()):
     """One auto session against a fresh in-process SITL; ``during(d, runner)`` runs once OFFBOARD is reached."""
     cfg = load_config([], ["runtime.flight_altitude_m=1.5", f"runtime.state_dir={tmp_path}", *extra])
     link = await MavlinkLink("udpin:127.0.0.1:0").start()
@@ -62,7 +57,7 @@ async def _session(tmp_path, pipeline, duration_s, *, during=None, params=None, 
         runner.vehicle.autopilot.params[k] = v
     flight_log = FlightLog(tmp_path, cfg)
     d = CompanionDaemon(cfg, pipeline(cfg), link, flight_log=flight_log, mission=Mission(duration_s=duration_s),
-                        notifier=notifier, start_mode="auto")  # fmt: skip
+                        start_mode="auto")  # fmt: skip
     samples = []
     try:
         task = asyncio.create_task(d.run())
@@ -133,45 +128,6 @@ async def test_the_gimbal_is_watched_given_up_to_another_controller_and_released
     d2, result2, runner2, _ = await _session(tmp_path, lambda c: AltitudeHold(c, 1.5), 2.0)
     assert result2.status == "completed" and "gimbal_released" in result2.timings
     assert d2.final_gimbal_primary == (0, 0)  # released on exit
-
-
-@pytest.mark.slow
-@pytest.mark.asyncio
-async def test_a_hung_solver_starves_the_watchdog_and_the_vehicle_holds(tmp_path):
-    hang, release = threading.Event(), threading.Event()
-    sock, env = _notify_socket(tmp_path)
-    notifier = SystemdNotifier(env)
-    pings: list[float] = []
-    hung_at: list[float] = []
-
-    async def collect(d, runner, gcs):
-        t_end = time.monotonic() + 6.0
-        while time.monotonic() < t_end:
-            if not hung_at and time.monotonic() > t_end - 4.0:
-                hang.set()
-                hung_at.append(time.monotonic())
-            try:
-                while True:
-                    if sock.recv(4096) == b"WATCHDOG=1":
-                        pings.append(time.monotonic())
-            except BlockingIOError:
-                pass
-            await asyncio.sleep(0.02)
-
-    try:
-        d, result, runner, _ = await _session(tmp_path, lambda c: AltitudeHold(c, 1.5, hang, release), 30.0,
-                                              during=collect, notifier=notifier)  # fmt: skip
-    finally:
-        release.set()
-        sock.close()
-        notifier.close()
-    t_hang = hung_at[0]
-    before = [t for t in pings if t < t_hang]
-    after = [t for t in pings if t > t_hang + 1.2]  # WATCHDOG_STALE_S 1 s + one ping period
-    assert len(before) >= 5 and not after, (len(before), after)
-    assert result.status == "failsafe" and "pipeline stalled" in result.reason
-    assert "hold" in result.timings  # AUTO.LOITER: the autopilot holds on its own
-    print(f"watchdog: {len(before)} pings before the hang, none from {1.2} s after it; {result.reason}")
 
 
 @pytest.mark.asyncio

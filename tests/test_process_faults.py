@@ -18,7 +18,6 @@ import json
 import math
 import os
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -30,6 +29,7 @@ import numpy as np
 import pytest
 from gcs_pilot import Pilot
 from pymavlink.dialects.v20 import common as mav
+from test_daemon import _notify_socket
 from test_faults_in_flight import (
     FLIGHT_SET,
     SimTime,
@@ -235,14 +235,6 @@ class GotoPipeline:
         return CycleOutputs(sp, {"mode": "track", "supervisor": {"consecutive_failures": 0}})
 
 
-def _notify_socket(tmp_path):
-    path = str(tmp_path / "notify.sock")
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(path)
-    sock.setblocking(False)
-    return sock, {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "400000", "WATCHDOG_PID": str(os.getpid())}
-
-
 @pytest.mark.slow
 @pytest.mark.asyncio
 async def test_a_hung_solver_starves_the_watchdog_and_the_vehicle_holds(tmp_path, monkeypatch):
@@ -318,10 +310,11 @@ async def test_a_hung_solver_starves_the_watchdog_and_the_vehicle_holds(tmp_path
     assert report["hold_drift_m"] < HOLD_RADIUS_M, report
     assert "disarmed" in result.timings and not runner.vehicle.armed
     # systemd: fed while the loop ran, starved for good once the solve hung (WATCHDOG_STALE_S)
-    assert any(t < t_hang for t in pings), "no watchdog pings before the hang"
+    assert len([t for t in pings if t < t_hang]) >= 5, "too few watchdog pings before the hang"
     last = max(pings)
     report["last_watchdog_after_hang_s"] = round(last - t_hang, 3)
-    assert last - t_hang < WATCHDOG_STALE_S + 0.5  # measured 0.8-1.0 s (a ping every 0.2 s until 1 s hung)
+    assert last - t_hang < WATCHDOG_STALE_S + 0.2  # measured 0.8-1.0 s (a ping every 0.2 s until 1 s hung)
+    assert "hold" in result.timings  # the failsafe's AUTO.LOITER, as the daemon marked it
     counters = result.counters
     assert counters["stale_holds"] > 0 and counters["skipped_cycles"] > 10
     print("hung solver:", json.dumps(report))
