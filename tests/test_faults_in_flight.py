@@ -50,6 +50,7 @@ from slot_companion.mavlink.position_target import HOLD_TYPE_MASK
 from slot_companion.planning.result import PlanResult, PlanStatus
 from slot_companion.runtime.flight_log import read_flight_log
 from slot_companion.runtime.mission import Mission
+from slot_companion.runtime.telemetry import MAX_PREDICT_S
 
 AUTOPILOT = (1, 1)
 #: m: outside a landing the vehicle's centre (0.1 m up at rest) stays above this. (Not failsafe.min_altitude_m: after
@@ -360,10 +361,11 @@ AUTO_FAULTS = (
     "object_occluded@13.5+4",  # 4 s > lost_timeout_s: lost, hold and look, then found again
     "telemetry_nan@19+0.3",  # NaN, inf, 1e9 in turn in every state message, 0.3 s < failsafe.state_timeout_s
     "imu_dropout@20.5+2",  # the daemon does not use HIGHRES_IMU
-    "object_leaves@26+4:distance_m=10,speed_m_s=5",  # 2 s out to 10 m (beyond the 9 m depth range), 2 s back
-    "camera_stall@39+3",  # 3 s > lost_timeout_s: no frame, so no detection and no VO: lost, hold and look, resume
+    "camera_stall@23+3",  # 3 s > lost_timeout_s: no frame, so no detection and no VO: lost, hold and look, resume
+    # last, so that its outcome (found on its way back, or by a later sweep) cannot change what an earlier fault sees
+    "object_leaves@29+4:distance_m=10,speed_m_s=5",  # 2 s out to 10 m (beyond the 9 m depth range), 2 s back
 )
-AUTO_DURATION_S = 44.0  # s tracking in OFFBOARD (to ~47 s sim: a whole search sweep after the dash), then land
+AUTO_DURATION_S = 47.0  # s tracking in OFFBOARD (to ~50 s sim: a whole search sweep after the dash), then land
 #: s from the object being well inside the image again (after a camera / occlusion fault) to a fused detection
 RESUME_S = 1.0  # measured 0.0-0.1 s (< 0: detected before it was 0.3 s well inside)
 
@@ -825,8 +827,15 @@ def _check_pilot_flight(cfg, f: FlightView, seen: dict) -> None:
         report["telemetry_loss_failsafe_after_s"] = round(t_fs - l0, 3)
         assert t_fs - l0 < cfg.failsafe.state_timeout_s + 0.5
         t_stop = PILOT_STOP_S  # sim s: the pilot script stopped the companion then
-        after = [t for t in att_sim if t_fs + period + 0.005 < t <= t_stop]
-        assert not after, f"{len(after)} attitude setpoints after the telemetry-loss failsafe"
+        # no attitude goes out once the state is older than MAX_PREDICT_S (+ 0.1 s: a stream period, the tlog's
+        # clock mapping): it would be flown open-loop; holds instead, which the autopilot closes on its own
+        after = [t for t in att_sim if l0 + MAX_PREDICT_S + 0.1 < t <= t_stop]
+        report["telemetry_loss_last_attitude_after_s"] = round(max([t - l0 for t in att_sim if l0 <= t <= t_stop],
+                                                                   default=-1.0), 3)  # fmt: skip
+        assert not after, f"{len(after)} attitude setpoints on a stale state after the telemetry loss"
+        report["telemetry_loss_sink_m"] = round(float(f.positions(l0, l0 + 0.05)[0][2] - np.min(
+            f.positions(l0, t_stop)[:, 2])), 3)  # fmt: skip
+        assert report["telemetry_loss_sink_m"] < 0.3
         seg = next(s for s in off if s[0] <= l0 <= s[1])
         assert seg[1] >= t_stop - 0.1, report["modes"]  # the holds got through: still OFFBOARD at the stop
         hold = f.positions(l1, t_stop)

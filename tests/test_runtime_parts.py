@@ -192,3 +192,39 @@ def test_a_fresh_plan_comes_with_its_next_stages():
     assert [a.t_s for a in out.ahead] == pytest.approx([4 * dt + k * dt for k in range(1, 6)])
     for a in out.ahead:
         assert np.all(np.isfinite(a.q_wb)) and 0.0 <= a.thrust_norm <= 1.0 and a.source == "fallback_shifted"
+
+
+
+def test_no_attitude_goes_out_on_a_state_older_than_max_predict():
+    """Telemetry stops: an attitude and thrust planned on an old state would be flown open-loop (in one pilot
+    flight the vehicle sank 0.8 m in the 0.5 s before the failsafe). Holds at the last pose go out instead."""
+    from slot_companion.runtime.daemon import Counters
+    from slot_companion.runtime.streamer import SetpointStreamer
+    from slot_companion.runtime.supervisor import Setpoint
+    from slot_companion.runtime.telemetry import MAX_PREDICT_S
+
+    now, sent = [100.0], []
+    link = SimpleNamespace(autopilot=SimpleNamespace(mode="OFFBOARD"), send=lambda m: sent.append(m.get_type()),
+                           target_system=1, target_component=1)  # fmt: skip
+    q = euler_to_quat(0.0, 0.0, 0.2)
+    arrival = 99.92  # the last state's arrival: telemetry stops then
+    telemetry = SimpleNamespace(pos=(0.0, arrival, np.array([1.0, 2.0, 1.5])), att=(0.0, arrival, q),
+                                age_s=lambda: now[0] - arrival)  # fmt: skip
+    streamer = SetpointStreamer(CFG, link, telemetry, Counters(), clock=lambda: now[0], t0=0.0)
+    streamer.set_state("track")
+    n_g = CFG.gimbal.n_g
+    plan = [Setpoint(100.0 + k * 0.01, q, np.zeros(3), 0.45, np.zeros(n_g), np.zeros(n_g), "sl_mpc")
+            for k in range(6)]  # fmt: skip
+    assert streamer.offer(1, plan[0], plan[1:]) is None
+    kinds = []
+    for dt in (0.0, 0.01, 0.03, 0.04):  # the state 0.08, 0.09, 0.11, 0.12 s old; the plan covers them all
+        now[0] = 100.0 + dt
+        assert streamer.current() is not None
+        sent.clear()
+        streamer.send_once()
+        kinds.append(sent[0])
+    assert 0.09 < MAX_PREDICT_S < 0.11
+    assert kinds == ["SET_ATTITUDE_TARGET", "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED",
+                     "SET_POSITION_TARGET_LOCAL_NED"]  # fmt: skip
+    assert streamer.counters.stale_state_holds == 2
+    np.testing.assert_allclose([streamer.hold.x, streamer.hold.y, streamer.hold.z], [2.0, 1.0, -1.5])  # NED

@@ -212,11 +212,12 @@ def fly(
                      "flight_log": log_path, "ground_truth_log": str(gt_path), "sitl_exit": sitl_rc,
                      "timings_s": result.timings, "daemon": {k: result.counters.get(k) for k in (
                          "setpoint_rate_hz", "setpoints_sent", "setpoints_resent", "hold_setpoints_sent",
-                         "stale_holds", "max_setpoint_gap_s", "setpoint_interval_ms", "cycles", "skipped_cycles",
-                         "missed_deadlines", "on_time_share", "control_slips", "loop_lag_ms", "pipeline_errors",
-                         "rejected_setpoints", "frames", "frames_skipped", "cycle_ms", "perception_ms",
-                         "view_planner_ms", "view_slots_deferred", "overload_transitions", "overloaded_ticks",
-                         "frames_shed", "imu_forwarded", "imu_rejected", "hover_thrust")}}  # fmt: skip
+                         "stale_holds", "stale_state_holds", "max_setpoint_gap_s", "setpoint_interval_ms", "cycles",
+                         "skipped_cycles", "missed_deadlines", "on_time_share", "control_slips", "loop_lag_ms",
+                         "pipeline_errors", "rejected_setpoints", "frames", "frames_skipped", "cycle_ms",
+                         "perception_ms", "view_planner_ms", "view_slots_deferred", "overload_transitions",
+                         "overloaded_ticks", "frames_shed", "imu_forwarded", "imu_rejected",
+                         "hover_thrust")}}  # fmt: skip
     try:
         summary["flight_log_summary"] = flight_log_summary(log_path)
         gt = ground_truth_summary(gt_path, config.camera)

@@ -56,6 +56,7 @@ class Counters:
     hold_setpoints_sent: int = 0
     preemptions: int = 0  # tracking stopped by the streamer because the autopilot left OFFBOARD
     stale_holds: int = 0  # holds sent in track because the newest planner output was too old
+    stale_state_holds: int = 0  # holds sent in track because the vehicle state was older than MAX_PREDICT_S
     frames: int = 0
     frames_skipped: int = 0  # frames replaced by a newer one before a cycle took them
     frames_shed: int = 0  # frames not perceived while overloaded (runtime.overload.frame_stride)

@@ -71,6 +71,9 @@ SEARCH_SWEEP_RAD_S = 0.4
 LOST_LOOK_S = 3.0
 #: m, height of the object's reference point assumed while searching (the SITL robot's centre)
 SEARCH_TARGET_Z_M = 0.1
+#: s, each sweep begins with a look nearly straight down (at a ground point this far from below the hold, m),
+#: where the azimuth sweep's view (at the ground point d_mid away) does not reach: an object close below is found
+NADIR_LOOK_S, NADIR_OFFSET_M = 1.0, 0.25
 #: control periods of a fresh plan's next stages sent with it: the stream stays on the plan (time-shifted)
 #: through up to this many late cycles before it falls back to holds
 AHEAD_STAGES = 5
@@ -187,7 +190,7 @@ class Pipeline:
         self._view_done = False  # a plan finished since the last step (reported as view_planned)
         self._view_info: dict = {}
         self._mode = "search"
-        self._hold: tuple[float, np.ndarray, float] | None = None  # (t_start, hold position, sweep azimuth 0)
+        self._hold: tuple[float, np.ndarray, float, float] | None = None  # (t_start, hold pos, azimuth 0, sweep sign)
         self._lost_target: np.ndarray | None = None
         self._counts = {"cycles": 0, "frames": 0, "detections": 0, "accepted": 0, "rejected": 0, "invalid_states": 0,
                         "perception_errors": 0, "ot_failures": 0, "view_plans": 0, "view_infeasible": 0,
@@ -426,24 +429,36 @@ class Pipeline:
             self.ot_mpc.reset()
 
     def _search(self, t: float, nav: NavState, yaw: float, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Hold where the search began; the camera looks at the last estimate (lost), then sweeps.
+        """Hold where the search began; the camera looks at the last estimate (lost), then nearly straight down
+        for ``NADIR_LOOK_S``, then sweeps its azimuth at the elevation of a ground point ``d_mid`` away.
 
-        Returns the hold path, its (zero) velocity and the look target, (N+1, 3) each at the low level's dt.
+        The lost object's look target is the predictor's constant-velocity extrapolation at the height where it
+        was last seen (its vertical speed, from depth noise, is not extrapolated). The sweep turns against the
+        object's last bearing rate about the hold, so that it meets an object circling the vehicle within
+        2 pi / (``SEARCH_SWEEP_RAD_S`` + its rate), however fast it circles. Returns the hold path, its (zero)
+        velocity and the look target, (N+1, 3) each at the low level's dt.
         """
         oc = self.ot_mpc.cfg
         N, dt = self.low_level.N, self.low_level.dt_s
-        if mode == "lost" and self.predictor.initialized and (self._hold is None or t - self._hold[0] <= LOST_LOOK_S):
+        lost = mode == "lost" and self.predictor.initialized
+        if lost and (self._hold is None or t - self._hold[0] <= LOST_LOOK_S):
             self._lost_target = self.predictor.position_w_m  # constant-velocity extrapolation since the last sighting
+            self._lost_target[2] = self.filter.position_w_m[2]
         if self._hold is None:
             p = nav.p_w_m.copy()
             p[2] = float(np.clip(p[2], oc.z_min_m, oc.z_max_m))
-            self._hold = (t, p, yaw)
-        t0, hold, az0 = self._hold
+            sweep = 1.0
+            if lost:
+                r, v = self.predictor.position_w_m[:2] - p[:2], self.predictor.velocity_w_m_s[:2]
+                sweep = -1.0 if r[0] * v[1] - r[1] * v[0] > 0.0 else 1.0  # against its bearing rate
+            self._hold = (t, p, yaw, sweep)
+        t0, hold, az0, sweep = self._hold
         if mode == "lost" and self._lost_target is not None:  # the sweep starts toward the extrapolated estimate
             az0 = math.atan2(self._lost_target[1] - hold[1], self._lost_target[0] - hold[0])
         look = t + np.arange(N + 1) * dt - t0 - (LOST_LOOK_S if mode == "lost" else 0.0)
-        az = az0 + SEARCH_SWEEP_RAD_S * np.maximum(look, 0.0)
-        target = np.column_stack([hold[0] + self.d_mid_m * np.cos(az), hold[1] + self.d_mid_m * np.sin(az),
+        az = az0 + sweep * SEARCH_SWEEP_RAD_S * np.maximum(look - NADIR_LOOK_S, 0.0)
+        r = np.where((look >= 0.0) & (look < NADIR_LOOK_S), NADIR_OFFSET_M, self.d_mid_m)
+        target = np.column_stack([hold[0] + r * np.cos(az), hold[1] + r * np.sin(az),
                                   np.full(N + 1, SEARCH_TARGET_Z_M)])  # fmt: skip
         if mode == "lost" and self._lost_target is not None:
             target[look <= 0.0] = self._lost_target

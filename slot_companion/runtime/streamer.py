@@ -13,7 +13,10 @@ States:
   the current pose until a fresh output comes (``stale_holds``; the failsafe's stall rule acts if it
   lasts). Sent only while the autopilot's last heartbeat says OFFBOARD: on the heartbeat that shows a mode
   other than OFFBOARD (the daemon calls :meth:`send_once` at once), and at every send, a hold at the current
-  pose goes out instead, and the streamer stays in ``hold`` (``preemptions``).
+  pose goes out instead, and the streamer stays in ``hold`` (``preemptions``). Nor while the vehicle state
+  is older than ``telemetry.MAX_PREDICT_S`` (telemetry stopped): an attitude and thrust planned on a state
+  that old would be flown open-loop, so holds at the last pose go out instead, which the autopilot closes on
+  its own estimate (``stale_state_holds``), until fresh state comes (or the failsafe's ``state_timeout_s``).
 
 The thrust of a tracking setpoint is re-mapped through the online hover-thrust estimate before it is
 encoded. A setpoint that ``mavlink.convert`` refuses (non-finite, out of bounds) is never sent; the
@@ -32,6 +35,7 @@ from pymavlink.dialects.v20 import common as mav
 from ..geometry import quat_to_euler
 from ..mavlink import convert
 from ..mavlink.position_target import hold_target, position_target_message
+from .telemetry import MAX_PREDICT_S
 
 STATES = ("off", "hold", "track")
 RESEND_PERIODS = 2.0  # control periods a plan stage may stay on the wire (re-sent) before it is stale
@@ -136,7 +140,10 @@ class SetpointStreamer:
             self.set_state("hold")  # someone else has the vehicle: from now on only holds at the current pose
         if self.state == "track":
             entry = self.current()
-            if entry is not None:
+            if entry is not None and self.telemetry.age_s() > MAX_PREDICT_S:  # flown open-loop: hold instead
+                self.counters.stale_state_holds += 1
+                self._send_hold()
+            elif entry is not None:
                 self._send_tracking(*entry)
             elif self.plan is not None:  # planner output too old: the autopilot holds until a fresh one comes
                 self.counters.stale_holds += 1
