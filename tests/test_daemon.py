@@ -61,7 +61,8 @@ class FakePipeline:
 @pytest.mark.asyncio
 async def test_setpoint_stream_keeps_rate_and_sends_only_fresh_output():
     """50 ms solves: the stream keeps its rate with holds at the current pose (every output is more than 2
-    periods old when it comes); then fast solves: attitudes at the stream rate, each re-sent at most once."""
+    periods old when it comes); then fast solves: attitudes at the stream rate, each re-sent at most once;
+    then the telemetry stops: holds only, once the state is older than MAX_PREDICT_S."""
     cfg = load_config([])
     pipeline = FakePipeline(cfg, block_s=0.05, nan_every=3)
     async with linked() as (link, peer):
@@ -72,8 +73,16 @@ async def test_setpoint_stream_keeps_rate_and_sends_only_fresh_output():
         d = CompanionDaemon(cfg, pipeline, link, start_mode="auto")
         telemetry = asyncio.create_task(d._telemetry_task())
         await asyncio.sleep(0.05)
-        peer.mav.send(mav.MAVLink_local_position_ned_message(1010, 2.0, 1.0, -1.5, 0.0, 0.0, 0.0))
-        peer.mav.send(mav.MAVLink_attitude_quaternion_message(1010, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+        async def state_at_100_hz():  # the autopilot's telemetry: a state older than MAX_PREDICT_S is not flown
+            t_ms = 1010
+            while True:
+                peer.mav.send(mav.MAVLink_local_position_ned_message(t_ms, 2.0, 1.0, -1.5, 0.0, 0.0, 0.0))
+                peer.mav.send(mav.MAVLink_attitude_quaternion_message(t_ms, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+                t_ms += 10
+                await asyncio.sleep(0.01)
+
+        feed = asyncio.create_task(state_at_100_hz())
         await asyncio.sleep(0.05)
         d.streamer.set_state("track")
         d.streamer.gimbal_owned = True  # as after DO_GIMBAL_MANAGER_CONFIGURE
@@ -94,6 +103,11 @@ async def test_setpoint_stream_keeps_rate_and_sends_only_fresh_output():
         resent0, (a2, h2), t2 = c.setpoints_resent, sent(), time.monotonic()
         await asyncio.sleep(1.0)
         resent3, (a3, h3), t3 = c.setpoints_resent, sent(), time.monotonic()
+        feed.cancel()  # the telemetry stops: holds at the last pose within MAX_PREDICT_S (+ 2 stream periods)
+        await asyncio.sleep(0.12)
+        a4, h4 = sent()
+        await asyncio.sleep(0.3)
+        a5, h5 = sent()
         for task in (control, stream, telemetry):
             task.cancel()
     # slow solves: the stream holds its rate, with holds at the vehicle's pose (NED 2, 1, -1.5), no attitudes
@@ -110,6 +124,7 @@ async def test_setpoint_stream_keeps_rate_and_sends_only_fresh_output():
     assert c.rejected_setpoints > 0  # the NaN-thrust setpoints were refused ...
     att = peer.of_type("SET_ATTITUDE_TARGET")
     assert all(math.isfinite(m.thrust) and m.type_mask == 7 for m in att)  # ... and never sent
+    assert a5 == a4 and h5 - h4 > 20 and c.stale_state_holds >= h5 - h4, (a5 - a4, h5 - h4, c.stale_state_holds)
     gimbal = peer.of_type("GIMBAL_MANAGER_SET_PITCHYAW")
     assert gimbal and gimbal[-1].pitch == pytest.approx(-0.3)  # pitch = -tilt
     gaps_ms = np.asarray(c.gap_ms)  # the machine may be loaded: no bound on the single worst gap
