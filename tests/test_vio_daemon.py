@@ -1,7 +1,8 @@
 """The visual-inertial estimator in the daemon, end to end: ``fly`` on ``ellipse`` with
-``runtime.vision_estimator: vio``. The companion asks the SITL for HIGHRES_IMU at ``mavlink.imu_rate_hz``, forwards
-each reading to its perception process (on the frames' clock), and the VIO there runs on the frames and those
-readings. Judged against the SITL's ground truth, which the companion never reads."""
+``runtime.vision_estimator: vio``, flown on it (``runtime.state_source: vision``). The companion asks the SITL
+for HIGHRES_IMU at ``mavlink.imu_rate_hz``, forwards each reading to its perception process (on the frames'
+clock), and the VIO there runs on the frames and those readings. Judged against the SITL's ground truth, which
+the companion never reads."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from slot_companion.runtime.flight_log import read_flight_log
 
 @pytest.mark.slow
 def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tmp_path):
-    cfg = load_config([], ["runtime.vision_estimator=vio"])
+    cfg = load_config([], ["runtime.vision_estimator=vio", "runtime.state_source=vision"])
     result, s = fly(cfg, scenario="ellipse", duration_s=10.0, seed=0, log_dir=str(tmp_path))
     assert result.status == "completed", (result.status, result.reason)
     c = result.counters
@@ -55,12 +56,22 @@ def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tm
         truth = np.array([np.interp(t_sim, gt_t, gt_p[:, k]) for k in range(3)])
         errs.append(np.linalg.norm(np.asarray(vo["p_w_m"]) - truth))
     errs = np.asarray(errs)
+    # flown on it: the planners' state is the VIO's, valid also while it coasts on the IMU (lost to vision)
+    navs = [r["status"].get("nav") or {} for r in cycles]
+    report["nav_valid_share"] = round(float(np.mean([bool(n.get("valid")) for n in navs])), 3)
+    report["nav_coasting_share"] = round(float(np.mean([bool(n.get("coasting")) for n in navs])), 3)
+    report["object_in_image_pct"] = s["ground_truth"]["object_in_image_pct"]
     report.update(vio_cycles=len(errs), vio_lost_cycles=lost, vio_error_median_m=round(float(np.median(errs)), 4),
                   vio_error_max_m=round(float(np.max(errs)), 4))  # fmt: skip
     print("vio in the daemon:", report)
-    # measured (3 runs): 272-417 cycles with an estimate, lost in 28-43 % of the tracking cycles (the ellipse
-    # floor is poor in corners: the VIO bridges on the IMU), error median 0.048-0.070 m, max 0.117-0.276 m; with
-    # the VIO started at the frame's time from a newer state (the perception process behind its camera): median
-    # 0.23-0.86 m, max 1.09 m
-    assert len(errs) > 150, report
+    # measured (3 runs, flown on the VIO): 529-676 tracking cycles with an estimate, lost to vision in 11-15 % of
+    # them (the ellipse floor is poor in corners: the VIO coasts on the IMU, 10-16 % of all cycles), error median
+    # 0.035-0.049 m, max 0.077-0.101 m; nav valid 99.0-99.6 % of the cycles, the object in the image 96.4 %.
+    # Flown on the autopilot's state instead: lost in 28-43 %, error median 0.048-0.070 m, max 0.117-0.276 m.
+    # With the VIO started at the frame's time from a newer state (the perception process behind its camera):
+    # median 0.23-0.86 m, max 1.09 m. With a coasting VIO counted invalid (COAST_MAX_STD_M 0), the flight ends in
+    # the failsafe ("navigation state invalid") at the first frames lost over the floor
+    assert len(errs) > 250, report
     assert report["vio_error_median_m"] < 0.12 and report["vio_error_max_m"] < 0.45, report
+    assert report["nav_valid_share"] >= 0.95 and report["nav_coasting_share"] > 0.0, report
+    assert report["object_in_image_pct"] >= 85.0, report

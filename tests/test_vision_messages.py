@@ -15,7 +15,7 @@ from slot_companion.geometry import (
     quat_to_rot,
     rot_to_quat,
 )
-from slot_companion.localization.state_source import NavState, select_nav_state
+from slot_companion.localization.state_source import COAST_MAX_STD_M, NavState, select_nav_state
 from slot_companion.localization.visual_odometry import VoEstimate
 from slot_companion.mavlink.vision_messages import (
     from_upper_triangle,
@@ -162,12 +162,12 @@ def test_vision_position_estimate_round_trip():
         vision_position_estimate_message(0, np.array([np.nan, 0, 0]), R_w_b, cov)
 
 
-def _vo(lost=False, t_s=1.0, v=(0.2, 0.0, 0.0)):
+def _vo(lost=False, t_s=1.0, v=(0.2, 0.0, 0.0), inertial=False, pos_var=1e-4):
     R_w_c = euler_to_rot(0, 0, 0.3) @ gimbal_rotation([0.6], ["tilt"])
     return VoEstimate(
         t_s=t_s, p_w_m=np.array([1.0, 1.0, 1.5]), R_w_c=R_w_c, v_w_m_s=None if v is None else np.array(v),
-        cov_6=1e-4 * np.eye(6), cov_v=1e-3 * np.eye(3), n_inliers=120, n_tracked=150, lost=lost,
-        reset_counter=2, keyframe_id=4, quality_pct=75, points_w_m=np.zeros((0, 3)),
+        cov_6=np.diag([pos_var] * 3 + [1e-4] * 3), cov_v=1e-3 * np.eye(3), n_inliers=120, n_tracked=150,
+        lost=lost, reset_counter=2, keyframe_id=4, quality_pct=75, points_w_m=np.zeros((0, 3)), inertial=inertial,
     )  # fmt: skip
 
 
@@ -192,6 +192,13 @@ def test_state_source_selection():
     assert np.allclose(s.p_w_m, [1.0 + 0.2 * 0.1, 1.0, 1.5])  # predicted to the control time
     assert np.allclose(s.q_wb, ap.q_wb)  # attitude stays the autopilot's
     assert not select_nav_state("vision", 1.1, ap, _vo(lost=True)).valid
+    # a VIO estimate lost to vision coasts on the IMU: flown on while its position std is within COAST_MAX_STD_M
+    s = select_nav_state("vision", 1.1, ap, _vo(lost=True, inertial=True, pos_var=(0.9 * COAST_MAX_STD_M) ** 2))
+    assert s.valid and s.coasting
+    assert not select_nav_state("vision", 1.1, ap, _vo(lost=True, inertial=True,
+                                                      pos_var=(1.1 * COAST_MAX_STD_M) ** 2)).valid  # fmt: skip
+    assert not select_nav_state("vision", 1.1, ap, _vo(lost=True, inertial=True, pos_var=math.nan)).valid
+    assert not select_nav_state("vision", 1.1, ap, _vo(inertial=True)).coasting  # tracked: not coasting
     assert not select_nav_state("vision", 1.1, ap, None).valid
     assert not select_nav_state("vision", 3.0, ap, _vo()).valid
     assert np.allclose(select_nav_state("vision", 1.1, ap, _vo(v=None)).v_w_m_s, ap.v_w_m_s)

@@ -11,8 +11,12 @@
 
 ``valid`` is False when the state must not be flown on: with ``vision``, VO lost or no VO
 estimate younger than ``max_age_s``; with ``autopilot``, an autopilot state older than
-``max_age_s``. The supervisor turns that into its failsafe; this module never hides it behind
-a silent fallback.
+``max_age_s``. A visual-inertial estimate (``VoEstimate.inertial``) that is lost to vision but
+coasting on the IMU stays valid while its position standard deviation is at most
+``COAST_MAX_STD_M`` (``NavState.coasting``): the IMU bridges a few feature-poor frames, as the
+paper's Dynamic-VINS does, instead of a failsafe at the first frame without features. The
+supervisor turns an invalid state into its failsafe; this module never hides it behind a silent
+fallback.
 """
 
 from __future__ import annotations
@@ -20,6 +24,10 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+
+#: m, largest position standard deviation of a VIO estimate coasting on the IMU that is still flown on: a third
+#: of OT-MPC's distance band (d_min 1.5 to d_max 1.8 m), so that 1 sigma of drift stays well inside it [chosen]
+COAST_MAX_STD_M = 0.1
 
 
 @dataclass(frozen=True)
@@ -32,6 +40,7 @@ class NavState:
     q_wb: np.ndarray
     source: str = "autopilot"
     valid: bool = True
+    coasting: bool = False  # a VIO estimate lost to vision, carried by the IMU (valid within COAST_MAX_STD_M)
 
 
 def select_nav_state(
@@ -50,5 +59,9 @@ def select_nav_state(
     age = t_s - vo.t_s
     v = vo.v_w_m_s if vo.v_w_m_s is not None else autopilot.v_w_m_s
     p = vo.p_w_m + (np.asarray(v, float) * age if 0.0 <= age <= max_age_s else 0.0)
-    ok = (not vo.lost) and 0.0 <= age <= max_age_s and bool(np.all(np.isfinite(p)))
-    return NavState(t_s, np.asarray(p, float), np.asarray(v, float), autopilot.q_wb, "vision", ok)
+    cov_p = np.asarray(vo.cov_6, float)[:3, :3]
+    coasting = bool(vo.lost and vo.inertial and np.all(np.isfinite(cov_p)))
+    if coasting:
+        coasting = float(np.max(np.linalg.eigvalsh(cov_p))) <= COAST_MAX_STD_M**2
+    ok = (not vo.lost or coasting) and 0.0 <= age <= max_age_s and bool(np.all(np.isfinite(p)))
+    return NavState(t_s, np.asarray(p, float), np.asarray(v, float), autopilot.q_wb, "vision", ok, coasting and ok)

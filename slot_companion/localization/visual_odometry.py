@@ -56,7 +56,9 @@ class VoEstimate:
     6x6 covariance of [position (m), world rotation (rad)]; ``cov_v`` 3x3 velocity covariance;
     ``n_inliers`` PnP inliers (the tracking-quality figure), ``n_tracked`` tracks before RANSAC;
     ``quality_pct`` 0..100 (0 when lost, 100 at 2 x ``keyframe_min_tracked`` inliers);
-    ``lost`` no pose from vision this frame; ``points_w_m`` inlier landmarks in the world (m).
+    ``lost`` no pose from vision this frame; ``points_w_m`` inlier landmarks in the world (m);
+    ``inertial`` the pose is carried by the IMU through frames without vision (the VIO's): while lost it
+    is still an estimate, with the covariance of its coasting.
     """
 
     t_s: float
@@ -72,6 +74,7 @@ class VoEstimate:
     keyframe_id: int
     quality_pct: int
     points_w_m: np.ndarray = field(repr=False)
+    inertial: bool = False
 
     @property
     def q_wc(self) -> np.ndarray:

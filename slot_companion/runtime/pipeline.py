@@ -244,6 +244,8 @@ class Pipeline:
         auto = NavState(st.t_s, st.pos_w_m, st.vel_w_m_s, st.q_wb)
         nav = select_nav_state(self.cfg.runtime.state_source, t, auto, self._vo_est, self.cfg.failsafe.state_timeout_s)
         status["nav"] = {"source": nav.source, "valid": bool(nav.valid), "p_w_m": _lst(nav.p_w_m)}
+        if nav.coasting:
+            status["nav"]["coasting"] = True
         yaw = float(quat_to_euler(st.q_wb)[2])
         if not nav.valid:
             auto_ok = select_nav_state("autopilot", t, auto, None, self.cfg.failsafe.state_timeout_s).valid
