@@ -310,6 +310,7 @@ class RuntimeConfig(_Section):
     state_dir: str
     solve_time_s: NonNeg
     perception_latency_s: NonNeg
+    control_priority: Annotated[int, Field(ge=0, le=49)]  # SCHED_FIFO priority of the control threads, 0 = off
     overload: OverloadConfig
 
     @model_validator(mode="after")

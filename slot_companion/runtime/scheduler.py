@@ -19,6 +19,9 @@
 - With ``runtime.vision_estimator: vio``: each HIGHRES_IMU (at ``mavlink.imu_rate_hz``) on the frames' clock into the
   perception process's IMU ring (:meth:`ControlLoop.imu`); the shared vehicle state carries its own time on
   that clock, so that a perception process behind its camera starts the VO / VIO from the state at its time.
+- Priority (:mod:`.priority`): the event loop's thread (telemetry, the control ticks, the setpoint stream) and
+  the control worker run under SCHED_FIFO at ``runtime.control_priority`` where the OS permits it (a refusal is
+  logged, ``control_priority_refused``), so that perception and other software wait for the 100 Hz cycle.
 - Overload (:mod:`.overload`): each tick that finds the worker busy or wakes more than half a period late
   is late; too many late ticks in a window and the loop sheds work in a defined way (the view planner at
   1 / ``runtime.overload.view_rate_divisor`` of its rate, perception on every ``frame_stride``-th frame)
@@ -45,6 +48,7 @@ from .flight_log import jsonable
 from .overload import OverloadChange, OverloadMonitor
 from .perception_worker import PerceptionProcess
 from .pipeline import CycleInputs, CycleOutputs
+from .priority import raise_to_realtime, restore
 from .telemetry import autopilot_time_to_local, predict_state
 
 log = logging.getLogger(__name__)
@@ -62,7 +66,8 @@ class ControlLoop:
         self.cfg, self.pipeline, self.link, self.telemetry = cfg, pipeline, link, telemetry
         self.streamer, self.counters, self.clock, self.t0 = streamer, counters, clock, t0
         self.flight_log, self.camera_url, self.frame_clock = flight_log, camera_url, frame_clock
-        self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pipeline")
+        self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pipeline",
+                                         initializer=raise_to_realtime, initargs=(cfg.runtime.control_priority,))
         self.solve: asyncio.Future | None = None
         self.solve_started_t = -math.inf  # when the running (or last) cycle was handed to the worker
         self.snapshots: deque = deque(maxlen=8)  # perception snapshots not yet taken by a cycle
@@ -173,6 +178,18 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ control
     async def run(self) -> None:
+        """The control ticks, on the event loop's thread, which runs at ``runtime.control_priority`` while this
+        runs (:mod:`.priority`; the worker thread too, from its start)."""
+        previous = raise_to_realtime(self.cfg.runtime.control_priority)
+        if isinstance(previous, str):
+            log.warning("control threads at normal priority: %s", previous)
+            self.mark("control_priority_refused", message=previous)
+        try:
+            await self._ticks()
+        finally:
+            restore(previous)
+
+    async def _ticks(self) -> None:
         period = 1.0 / self.cfg.runtime.control_rate_hz
         loop = asyncio.get_running_loop()
         next_t = self.clock()
