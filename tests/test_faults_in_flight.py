@@ -872,8 +872,7 @@ async def test_a_busy_process_per_core_sheds_perception_and_views_and_the_stream
     from slot_companion.runtime.service import serve
     from slot_companion.runtime.streamer import RESEND_PERIODS
 
-    # the worst case: the control threads at the busy processes' priority (runtime.control_priority 0), not above
-    cfg = load_config([], [*FLIGHT_SET, f"runtime.state_dir={tmp_path}", "runtime.control_priority=0"])
+    cfg = load_config([], [*FLIGHT_SET, f"runtime.state_dir={tmp_path}"])
     sitl = start_sitl(tmp_path, duration_s=90.0)
     clock, stop, seen = GcsClock(sitl.gcs_port), threading.Event(), {}
     loader = threading.Thread(target=_load_script, args=(clock, stop, seen), daemon=True)

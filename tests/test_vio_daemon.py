@@ -64,9 +64,9 @@ def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tm
     report.update(vio_cycles=len(errs), vio_lost_cycles=lost, vio_error_median_m=round(float(np.median(errs)), 4),
                   vio_error_max_m=round(float(np.max(errs)), 4))  # fmt: skip
     print("vio in the daemon:", report)
-    # measured (3 runs, flown on the VIO): 529-676 tracking cycles with an estimate, lost to vision in 11-15 % of
+    # measured (4 runs, flown on the VIO): 529-766 tracking cycles with an estimate, lost to vision in 11-15 % of
     # them (the ellipse floor is poor in corners: the VIO coasts on the IMU, 10-16 % of all cycles), error median
-    # 0.035-0.049 m, max 0.077-0.101 m; nav valid 99.0-99.6 % of the cycles, the object in the image 96.4 %.
+    # 0.035-0.064 m, max 0.077-0.105 m; nav valid 99.0-99.7 % of the cycles, the object in the image 96.2-96.4 %.
     # Flown on the autopilot's state instead: lost in 28-43 %, error median 0.048-0.070 m, max 0.117-0.276 m.
     # With the VIO started at the frame's time from a newer state (the perception process behind its camera):
     # median 0.23-0.86 m, max 1.09 m. With a coasting VIO counted invalid (COAST_MAX_STD_M 0), the flight ends in

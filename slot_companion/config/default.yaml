@@ -195,9 +195,11 @@ runtime:
                                   # [measured here: bench cycle median 3.7 ms]
   perception_latency_s: 0.01      # s, lockstep's model of the perception worker: frame -> snapshot in the control
                                   # cycle [measured here: bench perception median 3.4-3.7 ms, one control period]
-  control_priority: 10            # SCHED_FIFO priority of the event loop and the control worker, 0 = normal
+  control_priority: 0             # SCHED_FIFO priority of the event loop and the control worker, 0 = normal
                                   # scheduling (runtime.priority; needs root, CAP_SYS_NICE or LimitRTPRIO)
-                                  # [measured here: see docs/results/realtime.md]
+                                  # [measured here: off; on 2 cores shared with perception and the SITL, 10
+                                  # made the cycles more punctual but starved perception (object in the image
+                                  # 32-73 % in 3 of 5 flights): docs/results/realtime.md]
   overload:                       # the control loop's own timing says the computer is overloaded (runtime.overload)
     window_s: 1.0                 # s of control ticks judged together [chosen: hand-set]
     enter_late_fraction: 0.5      # late ticks (skipped, or woken > half a period late) that enter overload: half
