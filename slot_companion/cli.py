@@ -124,6 +124,9 @@ def _fly_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=20.0, help="s of tracking in OFFBOARD [20]")
     parser.add_argument("--seed", type=int, default=None, help="seed of the SITL noise and planners [scenario's]")
     parser.add_argument("--log-dir", default=None, help="flight and ground-truth log directory [runtime.log_dir]")
+    parser.add_argument("--fault", action="append", default=None, metavar="SPEC",
+                        help="a SITL fault KIND@T[+DURATION][:KEY=VALUE,...] on the SITL's clock, e.g. "
+                             "imu_dropout@8+2 (repeatable; docs/sitl.md) [none]")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 

@@ -24,6 +24,8 @@ CASES = [
     (["fly", "--scenario", "nonexistent"], ["nonexistent"]),
     (["fly", "--scenario", "/etc/passwd"], ["passwd"]),
     (["fly", "--duration", "0"], ["duration"]),
+    (["fly", "--fault", "imu_dropout@x+2"], ["imu_dropout@x+2", "t_s"]),
+    (["fly", "--fault", "camera_stall@5+3", "--fault", "camera_stall@6+1"], ["overlap"]),
     (["fly", *BAD_SET], ["w_p"]),
     (["eval"], ["subcommand"]),
     (["eval", "run", "--scenario", "nonexistent"], ["nonexistent"]),

@@ -940,6 +940,8 @@ async def test_a_busy_process_per_core_sheds_perception_and_views_and_the_stream
                 run0 = t
             prev = key
         report["longest_unchanged_attitude_s"] = round(longest, 4)
-        assert longest <= RESEND_PERIODS * period + 0.5 * period + 0.005, report  # the bound, half a period, jitter
+        # the bound, half a period (a stage is picked that early), the sends' jitter under this load: measured 19.9-26.7
+        # ms in 3 runs, 32.2 ms in one CI run (2 periods + half + 7 ms)
+        assert longest <= RESEND_PERIODS * period + 0.5 * period + 0.010, report
     finally:
         print("load flight:", json.dumps(report))

@@ -48,13 +48,16 @@ def _sitl_pythonpath() -> str:
 
 
 def start_sitl(scenario: str, companion_port: int, camera_port: int, gt_log: Path, duration_s: float,
-               seed: int | None, stderr_path: Path, gcs_port: int = 0) -> subprocess.Popen:  # fmt: skip
-    """The bundled SITL as a subprocess on loopback (``gcs_port`` 0: no ground-station endpoint)."""
+               seed: int | None, stderr_path: Path, gcs_port: int = 0, faults=()) -> subprocess.Popen:  # fmt: skip
+    """The bundled SITL as a subprocess on loopback (``gcs_port`` 0: no ground-station endpoint); ``faults``:
+    its timed fault specs (``KIND@T[+DURATION][:KEY=VALUE,...]``, docs/sitl.md)."""
     cmd = [sys.executable, "-m", "sitl", "--scenario", scenario, "--companion-port", str(companion_port),
            "--gcs-port", str(gcs_port), "--host", "127.0.0.1", "--camera-port", str(camera_port), "--log", str(gt_log),
            "--duration", f"{duration_s:g}"]  # fmt: skip
     if seed is not None:
         cmd += ["--seed", str(seed)]
+    for spec in faults:
+        cmd += ["--fault", spec]
     env = dict(os.environ, PYTHONPATH=_sitl_pythonpath())
     with open(stderr_path, "w") as err:
         # its own session: a Ctrl-C in the terminal reaches only the companion, which lands, then stops the SITL
@@ -180,13 +183,17 @@ def fly(
     seed: int | None = None,
     log_dir: str | None = None,
     on_status=None,
+    faults: tuple[str, ...] = (),
 ) -> tuple[MissionResult, dict]:
     """Fly the SITL mission; returns (result, summary). ``on_status(line)``: the daemon's live status line
-    twice a second, then ``on_status(None)`` at the end. ``summary["ok"]``: mission completed, OFFBOARD held
-    for the duration and the vehicle ended landed and disarmed (by ground truth)."""
+    twice a second, then ``on_status(None)`` at the end. ``faults``: the SITL's timed faults (specs as its
+    ``--fault``, on its clock). ``summary["ok"]``: mission completed, OFFBOARD held for the duration and the
+    vehicle ended landed and disarmed (by ground truth)."""
+    from sitl.faults import check_schedule, parse_fault_spec
     from sitl.scenario import load_scenario  # the mission runner may import sitl
 
     load_scenario(scenario)  # a bad scenario is a one-line ScenarioError (ValueError) before anything starts
+    check_schedule([parse_fault_spec(f) for f in faults])  # a bad spec: one-line FaultError (ValueError)
     out_dir = Path(log_dir or config.runtime.log_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     # each mission flies a fresh SITL boot: its restart-guard markers live with its logs
@@ -197,7 +204,7 @@ def fly(
     mission = Mission(duration_s=duration_s)
     sitl_duration = duration_s + mission.takeoff_timeout_s + mission.land_timeout_s + 30.0
     t0 = time.monotonic()
-    proc = start_sitl(scenario, mav_port, cam_port, gt_path, sitl_duration, seed, err_path)
+    proc = start_sitl(scenario, mav_port, cam_port, gt_path, sitl_duration, seed, err_path, faults=faults)
     try:
         result, log_path = asyncio.run(serve(
             config, url=f"udpin:127.0.0.1:{mav_port}", camera_url=f"sitl://127.0.0.1:{cam_port}",
@@ -269,7 +276,7 @@ def fly_command(config, args) -> int:
     live = None if args.json or not sys.stderr.isatty() else _live_line
     try:
         _, summary = fly(config, scenario=args.scenario, duration_s=args.duration, seed=args.seed,
-                         log_dir=args.log_dir, on_status=live)  # fmt: skip
+                         log_dir=args.log_dir, on_status=live, faults=tuple(args.fault or ()))  # fmt: skip
     except (LinkError, ValueError, OSError) as exc:  # e.g. an unwritable log directory: one line, no traceback
         print(f"error: {exc}", file=sys.stderr)
         return 2
