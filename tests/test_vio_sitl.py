@@ -17,6 +17,8 @@ spread over seeds and the break each test was checked against.
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -24,6 +26,7 @@ import pytest
 from slot_companion.config import load_config
 from slot_companion.evaluation.metrics import ate_rmse
 from slot_companion.evaluation.vio_bench import VioRun, fly_orbit
+from slot_companion.localization.vio import VioParams
 
 CFG = load_config([])
 HOVER_S = 1.5  # fly_orbit's still hover before the orbit (s)
@@ -133,3 +136,24 @@ def test_pose_nees_within_the_chi2_band_over_5_seeds(orbit30):
     # no stretch of overconfidence: 99 % of the frames below chi2_15(0.99) / 5 = 6.12; measured 2.79, 4.44
     q99 = np.quantile(pos, 0.99), np.quantile(att, 0.99)
     assert max(q99) <= 6.12, q99
+
+
+IMU_GAP_S = (6.0, 7.5)  # s after the hover: no IMU sample reaches the VIO (a dropout), frames go on
+
+
+def test_an_imu_dropout_is_ridden_out_on_vision():
+    """1.5 s without IMU samples mid-orbit: the last sample is held across the gap with the error of a held
+    sample in the covariance (vio.gap_*_std 2.0 m/s^2, 0.5 rad/s; off by default, see default.yaml), so vision
+    keeps the state. Measured (seeds 0, 1): no frame lost,
+    no reset, error <= 10.3 / 8.3 mm, NEES <= 3.1 / 2.4. Without the gap's covariance (gap stds 0): 10 / 13 of
+    the 75 frames lost and re-anchored, error 38 / 44 mm, NEES up to 38 / 45."""
+    prm = dataclasses.replace(VioParams.from_config(CFG), gap_accel_std_m_s2=2.0, gap_gyro_std_rad_s=0.5)
+    run = fly(seed=0, duration_s=10.0, imu_gap_s=(IMU_GAP_S,), params=prm)
+    t = run.t_s - HOVER_S
+    gap = (t >= IMU_GAP_S[0]) & (t < IMU_GAP_S[1] + 1.0)  # the gap and the second after it
+    assert gap.sum() >= 70
+    e = run.p_true - run.p_est
+    m2 = nees(e[gap], run.cov_15[gap, 0:3, 0:3])
+    assert run.lost[gap].sum() <= 2 and run.reset_counter[-1] == 0, (run.lost[gap].sum(), run.reset_counter[-1])
+    assert np.linalg.norm(e[gap], axis=1).max() <= 0.02  # 2x the measured
+    assert m2.max() <= 16.27, m2.max()  # chi2_3(0.999)

@@ -276,6 +276,8 @@ class VioConfig(_Section):
     frame_max_lag_s: NonNeg
     frame_timeout_s: Pos
     max_imu_dt_s: Pos
+    gap_accel_std_m_s2: NonNeg
+    gap_gyro_std_rad_s: NonNeg
 
 
 # --------------------------------------------------------------------------- runtime & links

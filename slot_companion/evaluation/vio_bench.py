@@ -55,12 +55,13 @@ class VioRun:
 def fly_orbit(
     config: Config, seed: int = 0, duration_s: float = 30.0, rate_hz: float = 30.0, hover_s: float = 1.5,
     blank_s: tuple[tuple[float, float], ...] = (), params: VioParams | None = None, scenario: str = "textured",
-    turn_on_bias_std: tuple[float, float] | None = None,
+    turn_on_bias_std: tuple[float, float] | None = None, imu_gap_s: tuple[tuple[float, float], ...] = (),
 ) -> VioRun:  # fmt: skip
     """Fly the orbit for ``duration_s`` (s) after ``hover_s`` (s) of still hover, feeding the VIO
     (``params``, default from ``config``) the vehicle's IMU and frames at ``rate_hz`` (Hz).
     ``blank_s``: (start, end) windows (s after the hover) of featureless frames. ``turn_on_bias_std``:
-    (gyro rad/s, accel m/s^2) stds of the IMU's turn-on biases, drawn per seed (None: the SITL's, zero)."""
+    (gyro rad/s, accel m/s^2) stds of the IMU's turn-on biases, drawn per seed (None: the SITL's, zero).
+    ``imu_gap_s``: (start, end) windows (s after the hover) whose IMU samples never reach the VIO (a dropout)."""
     from sitl.scenario import load_scenario  # evaluation only: the companion core never imports sitl
     from sitl.vehicle import SimVehicle
 
@@ -103,10 +104,11 @@ def fly_orbit(
                 offboard = True
         veh.step(dt_imu)
         s = veh.read_imu()
-        c0 = time.perf_counter()
-        vio.imu(s.t_s, s.gyro_rad_s, s.accel_m_s2)
-        imu_s.append(time.perf_counter() - c0)
-        imu_since_frame += imu_s[-1]
+        if not any(a <= s.t_s - hover_s < b for a, b in imu_gap_s):
+            c0 = time.perf_counter()
+            vio.imu(s.t_s, s.gyro_rad_s, s.accel_m_s2)
+            imu_s.append(time.perf_counter() - c0)
+            imu_since_frame += imu_s[-1]
         if veh.t_s < (n_frames + 1) / rate_hz - 1e-9:
             continue
         n_frames += 1

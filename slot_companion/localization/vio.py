@@ -92,6 +92,8 @@ class VioParams:
     frame_max_lag_s: float  # a frame older than the state by more is ignored (s)
     frame_timeout_s: float  # no frame for this long = lost (s)
     max_imu_dt_s: float  # a longer IMU gap is bridged with the last sample held, and flagged (s)
+    gap_accel_std_m_s2: float  # the held sample's acceleration error over such a gap (1 sigma, m/s^2)
+    gap_gyro_std_rad_s: float  # and its rate error (1 sigma, rad/s)
     vo: VoParams  # the RGB-D front end's
 
     def __post_init__(self) -> None:
@@ -175,6 +177,7 @@ class VisualInertialOdometry:
         self._anchored = False  # a keyframe clone exists
         self._n_anchors = 0  # keyframes cloned since initialization
         self._t_frame = -math.inf
+        self._t_imu = -math.inf  # time of the last IMU sample fed (s)
         self._n_inl = 0
         self._landmarks_w = np.zeros((0, 3))
 
@@ -189,7 +192,7 @@ class VisualInertialOdometry:
     ) -> None:  # fmt: skip
         """Set the state explicitly (e.g. in the air); ``cov_15`` defaults to the ``init_*`` stds."""
         prm = self.params
-        self._t = float(t_s)
+        self._t = self._t_imu = float(t_s)
         self._p = np.asarray(p_w_m, float).reshape(3).copy()
         self._v = np.asarray(v_w_m_s, float).reshape(3).copy()
         self._R = quat_to_rot(np.asarray(q_wb, float))
@@ -253,10 +256,11 @@ class VisualInertialOdometry:
         dt = t - self._t
         if dt > self.params.max_imu_dt_s:
             self.n_imu_gaps += 1
-            self._propagate(self._last[0], self._last[1], dt - self.params.max_imu_dt_s)
+            self._propagate(self._last[0], self._last[1], dt - self.params.max_imu_dt_s, held=True)
             dt = t - self._t
         self._propagate(0.5 * (g + self._last[0]), 0.5 * (a + self._last[1]), dt)
         self._last = (g, a)
+        self._t_imu = t
         return True
 
     def _init_from_still(self, t: float, g: np.ndarray, a: np.ndarray) -> None:
@@ -293,7 +297,10 @@ class VisualInertialOdometry:
         self._last = (G[-1], A[-1])
         self._still.clear()
 
-    def _propagate(self, w_m: np.ndarray, f_m: np.ndarray, dt: float) -> None:
+    def _propagate(self, w_m: np.ndarray, f_m: np.ndarray, dt: float, held: bool = False) -> None:
+        """Propagate by ``dt`` (s) on the body rate ``w_m`` and specific force ``f_m``. ``held``: a sample held
+        across an IMU gap, whose error (``gap_*_std``, constant over the gap) enters the covariance, so that
+        vision, not the stale sample, decides the state after a dropout."""
         if dt <= 0:
             return
         prm = self.params
@@ -316,6 +323,15 @@ class VisualInertialOdometry:
         Pee = F @ P[:N_ERR, :N_ERR] @ F.T
         Pec = F @ P[:N_ERR, N_ERR:]
         Pee[np.diag_indices(N_ERR)] += self._q_psd * dt
+        if held:
+            sa2, sg2 = prm.gap_accel_std_m_s2**2, prm.gap_gyro_std_rad_s**2
+            for i in range(3):
+                p, v, th = _P.start + i, _V.start + i, _TH.start + i
+                Pee[p, p] += 0.25 * sa2 * dt**4
+                Pee[p, v] += 0.5 * sa2 * dt**3
+                Pee[v, p] += 0.5 * sa2 * dt**3
+                Pee[v, v] += sa2 * dt**2
+                Pee[th, th] += sg2 * dt**2
         P[:N_ERR, :N_ERR] = Pee
         P[:N_ERR, N_ERR:] = Pec
         P[N_ERR:, :N_ERR] = Pec.T
@@ -341,8 +357,13 @@ class VisualInertialOdometry:
         if frame.t_s < self._t - self.params.frame_max_lag_s or not math.isfinite(frame.t_s):
             self.n_rejected_frames += 1
             return self.estimate()
-        if frame.t_s > self._t and self._last is not None:
-            self._propagate(self._last[0], self._last[1], frame.t_s - self._t)
+        if frame.t_s > self._t and self._last is not None:  # the last sample held; beyond max_imu_dt_s, a gap
+            gap_from = max(self._t, self._t_imu + self.params.max_imu_dt_s)
+            if frame.t_s > gap_from:
+                self._propagate(self._last[0], self._last[1], gap_from - self._t)
+                self._propagate(self._last[0], self._last[1], frame.t_s - gap_from, held=True)
+            else:
+                self._propagate(self._last[0], self._last[1], frame.t_s - self._t)
         self._t_frame = max(frame.t_s, self._t_frame)
         res = self.front.step(frame, exclude_boxes)
         accepted = res.tracked and self._anchored and self._update(res, R_b_c)
