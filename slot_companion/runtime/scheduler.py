@@ -19,9 +19,9 @@
 - With ``runtime.vision_estimator: vio``: each HIGHRES_IMU (at ``mavlink.imu_rate_hz``) on the frames' clock into the
   perception process's IMU ring (:meth:`ControlLoop.imu`); the shared vehicle state carries its own time on
   that clock, so that a perception process behind its camera starts the VO / VIO from the state at its time.
-- Priority (:mod:`.priority`): the event loop's thread (telemetry, the control ticks, the setpoint stream) and
-  the control worker run under SCHED_FIFO at ``runtime.control_priority`` where the OS permits it (a refusal is
-  logged, ``control_priority_refused``), so that perception and other software wait for the 100 Hz cycle.
+- Priority (:mod:`.priority`): with ``runtime.control_priority`` > 0 (off by default: on 2 cores it starved
+  perception), the event loop's thread (telemetry, the control ticks, the setpoint stream) and the control
+  worker run under SCHED_FIFO where the OS permits it (a refusal is logged, ``control_priority_refused``).
 - Overload (:mod:`.overload`): each tick that finds the worker busy or wakes more than half a period late
   is late; too many late ticks in a window and the loop sheds work in a defined way (the view planner at
   1 / ``runtime.overload.view_rate_divisor`` of its rate, perception on every ``frame_stride``-th frame)
