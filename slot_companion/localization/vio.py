@@ -323,15 +323,13 @@ class VisualInertialOdometry:
         Pee = F @ P[:N_ERR, :N_ERR] @ F.T
         Pec = F @ P[:N_ERR, N_ERR:]
         Pee[np.diag_indices(N_ERR)] += self._q_psd * dt
-        if held:
-            sa2, sg2 = prm.gap_accel_std_m_s2**2, prm.gap_gyro_std_rad_s**2
-            for i in range(3):
-                p, v, th = _P.start + i, _V.start + i, _TH.start + i
-                Pee[p, p] += 0.25 * sa2 * dt**4
-                Pee[p, v] += 0.5 * sa2 * dt**3
-                Pee[v, p] += 0.5 * sa2 * dt**3
-                Pee[v, v] += sa2 * dt**2
-                Pee[th, th] += sg2 * dt**2
+        if held:  # a constant unknown acceleration and rate over the gap
+            sa2, I3 = prm.gap_accel_std_m_s2**2 * np.eye(3), np.eye(3)
+            Pee[_P, _P] += 0.25 * dt**4 * sa2
+            Pee[_P, _V] += 0.5 * dt**3 * sa2
+            Pee[_V, _P] += 0.5 * dt**3 * sa2
+            Pee[_V, _V] += dt**2 * sa2
+            Pee[_TH, _TH] += (prm.gap_gyro_std_rad_s * dt) ** 2 * I3
         P[:N_ERR, :N_ERR] = Pee
         P[:N_ERR, N_ERR:] = Pec
         P[N_ERR:, :N_ERR] = Pec.T
@@ -358,12 +356,10 @@ class VisualInertialOdometry:
             self.n_rejected_frames += 1
             return self.estimate()
         if frame.t_s > self._t and self._last is not None:  # the last sample held; beyond max_imu_dt_s, a gap
-            gap_from = max(self._t, self._t_imu + self.params.max_imu_dt_s)
-            if frame.t_s > gap_from:
-                self._propagate(self._last[0], self._last[1], gap_from - self._t)
-                self._propagate(self._last[0], self._last[1], frame.t_s - gap_from, held=True)
-            else:
-                self._propagate(self._last[0], self._last[1], frame.t_s - self._t)
+            split = min(frame.t_s, max(self._t, self._t_imu + self.params.max_imu_dt_s))
+            before, gap = split - self._t, frame.t_s - split
+            self._propagate(self._last[0], self._last[1], before)
+            self._propagate(self._last[0], self._last[1], gap, held=True)
         self._t_frame = max(frame.t_s, self._t_frame)
         res = self.front.step(frame, exclude_boxes)
         accepted = res.tracked and self._anchored and self._update(res, R_b_c)
