@@ -140,14 +140,21 @@ def test_telemetry_sees_an_autopilot_reboot_and_forgets_the_old_state():
         m._header = SimpleNamespace(srcSystem=1, srcComponent=1)
         tel.on_message(m)
     assert tel.reboots == 0 and tel.pos is not None
-    m = lpn(3_000)  # time_boot_ms went back 46.5 s: the autopilot rebooted
-    m._header = SimpleNamespace(srcSystem=1, srcComponent=1)
-    tel.on_message(m)
-    assert tel.reboots == 1 and tel.boot_ms == 3_000
+    for boot_ms in (1_000, 1_000, 50_030):  # a replayed old message (twice), then the live count: no reboot
+        m = lpn(boot_ms)
+        m._header = SimpleNamespace(srcSystem=1, srcComponent=1)
+        tel.on_message(m)
+        assert tel.reboots == 0 and tel.pos is not None and tel.pos[2][0] == 2.0
+    assert tel.rejected == 2 and tel.boot_ms == 50_030
+    for boot_ms in (3_000, 3_010):  # time_boot_ms went back 47 s, and counts on from there: a reboot
+        m = lpn(boot_ms)
+        m._header = SimpleNamespace(srcSystem=1, srcComponent=1)
+        tel.on_message(m)
+    assert tel.reboots == 1 and tel.boot_ms == 3_010
     other = lpn(60_000)
     other._header = SimpleNamespace(srcSystem=1, srcComponent=154)  # not the autopilot's component
     tel.on_message(other)
-    assert tel.boot_ms == 3_000
+    assert tel.boot_ms == 3_010
 
 
 def test_the_streamer_sends_the_plan_stage_whose_time_has_come_and_nothing_stale():

@@ -6,8 +6,10 @@
 - Gimbal joint angles from GIMBAL_DEVICE_ATTITUDE_STATUS; who controls the gimbal from
   GIMBAL_MANAGER_STATUS. No gimbal status means no vehicle state (never silent zero angles).
 - EXTENDED_SYS_STATE's landed state; HOME_POSITION's local position and altitude; STATUSTEXT.
-- An autopilot reboot shows as ``time_boot_ms`` going back by more than ``REBOOT_STEP_S``
-  (``reboots`` counts them; the sequencer re-reads the autopilot's parameters then).
+- An autopilot reboot shows as ``time_boot_ms`` going back by more than ``REBOOT_STEP_S``, confirmed by a
+  later message that continues the new count (``reboots`` counts them; the sequencer re-reads the autopilot's
+  parameters then). A lone message from the past (a replayed or stray one: the link is unsigned) is refused,
+  so that it cannot make the companion forget the vehicle's state.
 - Values no vehicle can have are refused like non-finite ones (counted in ``rejected``; the last good
   sample stays, and ages): a position beyond ``MAX_ABS_POSITION_M`` from the local origin, a speed above
   ``MAX_SPEED_M_S``, a body rate above ``convert.MAX_RATE_RAD_S`` (a corrupted or absurd message must not
@@ -86,12 +88,17 @@ class Telemetry:
         self.rejected = 0
         self.reboots = 0
         self.boot_ms: int | None = None  # the autopilot's latest time_boot_ms
+        self._reboot_ms: int | None = None  # time_boot_ms of a step back not yet confirmed as a reboot
         self.status_texts: list[str] = []
 
     def _stamp(self, time_boot_ms: int, arrival: float) -> float:
         if self.boot_ms is not None and time_boot_ms < self.boot_ms - REBOOT_STEP_S * 1e3:
+            if self._reboot_ms is None or not self._reboot_ms < time_boot_ms < self._reboot_ms + REBOOT_STEP_S * 1e3:
+                self._reboot_ms = int(time_boot_ms)  # a reboot, if the next message continues from here
+                raise convert.TelemetryRejected(f"time_boot_ms went back to {time_boot_ms} (unconfirmed reboot)")
             self.reboots += 1
             self.pos = self.att = None  # nothing from before the reboot describes the vehicle now
+        self._reboot_ms = None
         self.boot_ms = int(time_boot_ms)
         return autopilot_time_to_local(self.link, time_boot_ms * 1e-3, arrival, max_early_s=0.5)
 
