@@ -196,9 +196,25 @@ def test_a_fresh_plan_comes_with_its_next_stages():
     from slot_companion.runtime.pipeline import AHEAD_STAGES
 
     assert out.setpoint.source == "sl_mpc" and len(out.ahead) == AHEAD_STAGES == 5
-    assert [a.t_s for a in out.ahead] == pytest.approx([4 * dt + k * dt for k in range(1, 6)])
+    assert list(out.ahead.times_s) == pytest.approx([4 * dt + k * dt for k in range(1, 6)])
+    assert [a.t_s for a in out.ahead] == pytest.approx(out.ahead.times_s)  # made when read
     for a in out.ahead:
         assert np.all(np.isfinite(a.q_wb)) and 0.0 <= a.thrust_norm <= 1.0 and a.source == "fallback_shifted"
+    far = pipe.supervisor.ahead(4 * dt, [dt, 10.0, 2 * dt])
+    assert far[0] is not None and far[1] is None and far[2] is None  # none from the first the plan misses
+
+    from slot_companion.runtime.daemon import Counters
+    from slot_companion.runtime.streamer import SetpointStreamer
+
+    now = [4 * dt]
+    streamer = SetpointStreamer(CFG, SimpleNamespace(), None, Counters(), clock=lambda: now[0], t0=0.0)
+    assert streamer.offer(3, out.setpoint, far) is None
+    keys = []
+    for late in (0.0, 0.6, 1.6, 2.6):  # control periods after the plan's time
+        now[0] = (4 + late) * dt
+        entry = streamer.current()
+        keys.append(None if entry is None else entry[0])
+    assert keys == [(3, 0), (3, 1), (3, 1), (3, 1)]  # the plan's first stage after it, then no further
 
 
 

@@ -199,11 +199,19 @@ class WholeBodyOcp:
         # lbw <= w + dw <= ubw, with H = 2 J_r' J_r, grad = 2 J_r' r, A = dg/dw
         Jr = ca.jacobian(r, w)
         A = ca.jacobian(g_all, w)
-        # J_r' J_r is formed in numpy (dense 50 x 50): as an SX expression it is far slower to evaluate
-        self._qp_data = ca.Function(f"{name}_qp_data", [w, p], [r, Jr, g_all, A], ["w", "p"], ["r", "Jr", "g", "A"])
+        sx_data = ca.Function(f"{name}_qp_data", [w, p], [r, Jr, g_all, A], ["w", "p"], ["r", "Jr", "g", "A"])
         self.codegen_used, self.codegen_message = False, "codegen off"
         if cfg.sl_mpc.codegen:
-            self._qp_data, self.codegen_used, self.codegen_message = compile_cached(self._qp_data)
+            sx_data, self.codegen_used, self.codegen_message = compile_cached(sx_data)
+        # H and grad from the sparse J_r by CasADi's matrix product on the evaluated values (as an SX expression
+        # J_r' J_r is far slower to evaluate; in numpy, converting the sparse J_r costs more than the product)
+        w_mx, p_mx = ca.MX.sym("w", w.numel()), ca.MX.sym("p", p.numel())
+        r_mx, Jr_mx, g_mx, A_mx = sx_data(w_mx, p_mx)
+        self._qp_data = ca.Function(
+            f"{name}_qp_gn", [w_mx, p_mx],
+            [r_mx, ca.densify(2.0 * ca.mtimes(Jr_mx.T, Jr_mx)), 2.0 * ca.mtimes(Jr_mx.T, r_mx), g_mx, A_mx],
+            ["w", "p"], ["r", "H", "grad", "g", "A"],
+        )  # fmt: skip
         with _quiet_stdout():  # qpOASES prints its licence banner when it is instantiated
             self.qpsol = ca.conic(
                 f"{name}_qp", cfg.sl_mpc.qp_solver, {"h": ca.Sparsity.dense(w.numel(), w.numel()), "a": A.sparsity()},
@@ -303,9 +311,9 @@ class WholeBodyOcp:
         converged, iterations, qp_status, elastic = False, 0, "", -1.0
         try:
             for iterations in range(1, self.max_iter + 1):
-                r, Jr, g, A = self._qp_data(w, p)
-                Jr, r, g = np.asarray(Jr), np.asarray(r).ravel(), np.asarray(g).ravel()
-                qp_args = {"h": 2.0 * Jr.T @ Jr, "g": 2.0 * Jr.T @ r, "a": A,
+                _, H, grad, g, A = self._qp_data(w, p)
+                g = g.full().ravel()
+                qp_args = {"h": H, "g": grad, "a": A,
                            "lba": self._lbg - g, "uba": self._ubg - g, "lbx": lbw - w, "ubx": ubw - w}  # fmt: skip
                 if lam_a is not None:
                     qp_args["lam_a0"], qp_args["lam_x0"] = lam_a, lam_x
@@ -369,8 +377,8 @@ class WholeBodyOcp:
         n_c, n_w = A.shape
         eye, inf = np.eye(n_c), np.full(n_c, np.inf)
         sol = self.qpsol_elastic(
-            h=np.block([[qp["h"], np.zeros((n_w, n_c))], [np.zeros((n_c, n_w)), ELASTIC_L2 * eye]]),
-            g=np.concatenate([qp["g"], np.full(n_c, ELASTIC_L1)]),
+            h=np.block([[np.asarray(qp["h"]), np.zeros((n_w, n_c))], [np.zeros((n_c, n_w)), ELASTIC_L2 * eye]]),
+            g=np.concatenate([np.asarray(qp["g"]).ravel(), np.full(n_c, ELASTIC_L1)]),
             a=np.block([[A, eye], [A, -eye]]),
             lba=np.concatenate([qp["lba"], -inf]), uba=np.concatenate([inf, qp["uba"]]),
             lbx=np.concatenate([qp["lbx"], np.zeros(n_c)]), ubx=np.concatenate([qp["ubx"], inf]),

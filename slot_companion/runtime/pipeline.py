@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,11 +107,12 @@ class CycleInputs:
 @dataclass(frozen=True)
 class CycleOutputs:
     """The setpoint for ``t_s``, the pipeline's status, and ``ahead``: the same plan's setpoints 1 ..
-    ``AHEAD_STAGES`` control periods later (time-shifted; empty when the setpoint is a fallback)."""
+    ``AHEAD_STAGES`` control periods later (time-shifted, made when read: :class:`~.supervisor.AheadStages`;
+    empty when the setpoint is a fallback)."""
 
     setpoint: Setpoint | None
     status: dict
-    ahead: tuple[Setpoint, ...] = ()
+    ahead: Sequence[Setpoint | None] = ()
 
 
 def _f(x) -> float | None:
@@ -291,7 +292,7 @@ class Pipeline:
         if sp.source == self.low_level_name:  # a fresh plan: its next stages, for late next cycles
             period = 1.0 / self.cfg.runtime.control_rate_hz
             offsets = [k * period for k in range(1, AHEAD_STAGES + 1)]
-            ahead = self.supervisor.ahead(t, offsets, yaw, st.gimbal_angles_rad)
+            ahead = self.supervisor.ahead(t, offsets)
         return CycleOutputs(sp, self._status(status), ahead)
 
     # ------------------------------------------------------------------ stages

@@ -49,6 +49,7 @@ class SetpointStreamer:
         self.state = "off"
         self.gimbal_owned = False
         self.plan: tuple | None = None  # (cycle, [(t_s, att, gim), ...]): the newest output and its next stages
+        self._ahead: tuple = ((), ())  # the plan's later stages still to encode, and their times (s)
         self.encoded_t = -math.inf  # when the last valid tracking setpoint was made
         self.sent_thrust: float | None = None  # the last collective thrust sent (autopilot's 0..1), or None
         self.hold = None  # the current hold's PositionTarget (NED)
@@ -79,22 +80,41 @@ class SetpointStreamer:
         return self.state != "off"
 
     def offer(self, index: int, sp, ahead=()) -> str | None:
-        """Encode a planner setpoint (``runtime.supervisor.Setpoint``, for ``sp.t_s`` on our clock) and the
-        same plan's later stages ``ahead`` for tracking; why ``sp`` was refused, or None."""
+        """Encode a planner setpoint (``runtime.supervisor.Setpoint``, for ``sp.t_s`` on our clock) for tracking;
+        the same plan's later stages ``ahead`` (a sequence of setpoints, or None past the plan's end, with their
+        ``times_s``) are read and encoded only once their time comes (:meth:`current`). Why ``sp`` was refused,
+        or None."""
         try:
             first = self._encode(sp)
         except convert.SetpointRejected as exc:
             self.counters.rejected_setpoints += 1
             return str(exc)
-        plan = [(float(sp.t_s), *first)]
-        for later in ahead:
-            try:
-                plan.append((float(later.t_s), *self._encode(later)))
-            except convert.SetpointRejected:
-                break
-        self.plan = (index, plan)
+        self.plan = (index, [(float(sp.t_s), *first)])
+        times = getattr(ahead, "times_s", None)
+        self._ahead = (ahead, tuple(float(a.t_s) for a in ahead) if times is None else tuple(times))
         self.encoded_t = self.clock()
         return None
+
+    def _next_stage_t(self, plan: list, k: int) -> float | None:
+        """When plan stage ``k`` + 1 is due: encoded already, or still to be read from the offered stages."""
+        if k + 1 < len(plan):
+            return plan[k + 1][0]
+        _, times = self._ahead
+        return times[k] if k == len(plan) - 1 and k < len(times) else None
+
+    def _encode_stage(self, plan: list, k: int) -> bool:
+        """Read and encode plan stage ``k`` (= len(plan)) from the offered stages; False (no more stages) when
+        the plan no longer covers it or the encoder refuses it."""
+        ahead, times = self._ahead
+        sp = ahead[k - 1]
+        try:
+            if sp is None:
+                raise convert.SetpointRejected("past the plan")
+            plan.append((float(sp.t_s), *self._encode(sp)))
+            return True
+        except convert.SetpointRejected:
+            self._ahead = ((), ())
+            return False
 
     def _encode(self, sp) -> tuple:
         rt, fs = self.cfg.runtime, self.cfg.failsafe
@@ -115,7 +135,9 @@ class SetpointStreamer:
         now = self.clock()
         period = 1.0 / self.cfg.runtime.control_rate_hz
         k = 0
-        while k + 1 < len(plan) and plan[k + 1][0] <= now + 0.5 * period:
+        while (t_next := self._next_stage_t(plan, k)) is not None and t_next <= now + 0.5 * period:
+            if k + 1 == len(plan) and not self._encode_stage(plan, k + 1):
+                break
             k += 1
         if now - plan[k][0] > RESEND_PERIODS * period:
             return None

@@ -23,6 +23,7 @@ Frames: world ENU, body FLU, quaternions (w, x, y, z); gimbal joints from the bo
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -100,6 +101,29 @@ class SupervisorCounts:
         return {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.__dict__.items()}
 
 
+class AheadStages(Sequence):
+    """A plan's time-shifted setpoints at ``times_s`` (s), each sanitized and made on first read (then kept);
+    an entry is None from the first time the plan no longer covers. Read from one thread only."""
+
+    def __init__(self, supervisor: Supervisor, plan: _GoodPlan | None, times_s: tuple[float, ...]) -> None:
+        self._supervisor, self._plan, self.times_s = supervisor, plan, times_s
+        self._made: list[Setpoint | None] = []
+
+    def __len__(self) -> int:
+        return len(self.times_s)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[i] for i in range(*k.indices(len(self)))]
+        k = range(len(self))[k]
+        sup = self._supervisor
+        while len(self._made) <= k:
+            prev = self._made[-1] if self._made else True
+            sp = sup._shifted(self.times_s[len(self._made)], self._plan) if prev is not None else None
+            self._made.append(sup._bounded(sp)[0] if sp is not None and sup._finite(sp) else None)
+        return self._made[k]
+
+
 class Supervisor:
     """Fallback policy + setpoint sanitizer for one vehicle (see the module docstring)."""
 
@@ -148,16 +172,10 @@ class Supervisor:
                 return self.sanitize(shifted, yaw_rad, gimbal_rad)
         return self.hover(t_s, yaw_rad, gimbal_rad, reason=self.counts.last_reason)
 
-    def ahead(self, t_s: float, offsets_s, yaw_rad: float, gimbal_rad: np.ndarray) -> tuple[Setpoint, ...]:
-        """The last good plan's setpoints at ``t_s`` + each offset (s), sanitized; stops at the first the plan
-        no longer covers. Not counted: they are sent only if the next cycle is late."""
-        out = []
-        for dt in offsets_s:
-            sp = self._shifted(t_s + dt)
-            if sp is None or not self._finite(sp):
-                break
-            out.append(self._bounded(sp)[0])
-        return tuple(out)
+    def ahead(self, t_s: float, offsets_s) -> AheadStages:
+        """The last good plan's setpoints at ``t_s`` + each offset (s), made when first read (most are
+        never read: they go on the wire only if the next cycle is late). Not counted."""
+        return AheadStages(self, self._good, tuple(float(t_s) + float(dt) for dt in offsets_s))
 
     def hover(self, t_s: float, yaw_rad: float, gimbal_rad: np.ndarray, reason: str = "") -> Setpoint:
         """Level attitude at ``yaw_rad``, hover thrust, zero rates, gimbal held at ``gimbal_rad`` (clipped)."""
@@ -196,10 +214,10 @@ class Supervisor:
         x[self.layout.quat] = q / max(np.linalg.norm(q), 1e-9)
         return x
 
-    def _shifted(self, t_s: float) -> Setpoint | None:
-        """The setpoint the last good plan gives at ``t_s`` (its lookaheads included), or None when
-        there is none or the plan no longer covers the lookahead."""
-        plan = self._good
+    def _shifted(self, t_s: float, plan: _GoodPlan | None = None) -> Setpoint | None:
+        """The setpoint ``plan`` (default: the last good plan) gives at ``t_s`` (its lookaheads included), or
+        None when there is none or the plan no longer covers the lookahead."""
+        plan = self._good if plan is None else plan
         if plan is None or len(plan.x_pred) < 2 or len(plan.u_pred) < 1:
             return None
         elapsed = t_s - plan.t_s
