@@ -594,7 +594,7 @@ PILOT_SOLVER_FAIL_S = (36.0, 40.5)  # SL-MPC fails from 36 s until the pilot too
 PILOT_HANDOVERS_S = (6.0, 17.0, 26.5, 32.0, 42.5)  # sim s at (or after) which the pilot selects OFFBOARD
 PILOT_CHECKS_S = (10.5, 20.5, 28.5, 34.5)  # sim s: before each fault, the pilot hands over again if the
 # companion is not tracking (a failsafe of its own, e.g. SL-MPC failing 11 cycles in a row on this loaded machine)
-PILOT_STOP_S = 48.0
+PILOT_STOP_S = 49.0  # (4.5 s after the telemetry loss: the autopilot brakes from up to 1.6 m/s and settles on its hold)
 
 
 def _pilot_script(pilot, pipeline, phase, stop) -> dict:
@@ -838,9 +838,21 @@ def _check_pilot_flight(cfg, f: FlightView, seen: dict) -> None:
         assert report["telemetry_loss_sink_m"] < 0.3
         seg = next(s for s in off if s[0] <= l0 <= s[1])
         assert seg[1] >= t_stop - 0.1, report["modes"]  # the holds got through: still OFFBOARD at the stop
-        hold = f.positions(l1, t_stop)
+        # the hold is the last pose the companion heard (frozen); the vehicle, moving then, brakes, overshoots and comes
+        # back to it (the autopilot's response: reported; 0.9 m from 1.6 m/s in one run, still coming back at l1)
+        at_loss = f.positions(l0, l0 + 0.05)[0]
+        holds = [m for t, d, m in f.recs if d == "out" and m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+                 and l0 <= f.sim(t) <= t_stop]  # fmt: skip
+        targets = np.asarray([[m.y, m.x, -m.z] for m in holds])  # NED -> ENU
+        assert len(holds) > 100 and np.ptp(targets, axis=0).max() < 1e-6  # one frozen pose
+        report["telemetry_loss_hold_target_from_loss_pose_m"] = round(float(np.linalg.norm(targets[0] - at_loss)), 3)
+        assert report["telemetry_loss_hold_target_from_loss_pose_m"] < 0.15
+        report["telemetry_loss_hold_overshoot_m"] = round(float(np.max(np.linalg.norm(
+            f.positions(l0, t_stop) - at_loss, axis=1))), 3)  # fmt: skip
+        hold = f.positions(t_stop - 1.0, t_stop)
         report["telemetry_loss_hold_drift_m"] = round(float(np.max(np.linalg.norm(hold - hold[0], axis=1))), 3)
-        assert report["telemetry_loss_hold_drift_m"] < 0.3
+        report["telemetry_loss_hold_offset_m"] = round(float(np.linalg.norm(hold[-1] - targets[0])), 3)
+        assert report["telemetry_loss_hold_drift_m"] < 0.3 and report["telemetry_loss_hold_offset_m"] < 0.5
     finally:
         print("pilot faults flight:", json.dumps(report))
 
