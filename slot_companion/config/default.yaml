@@ -177,9 +177,8 @@ vio:                              # visual-inertial odometry (ESKF), docs/design
   max_imu_dt_s: 0.05              # s, a longer IMU gap is bridged with the last sample held, and counted [chosen: hand-set, 12 samples at 250 Hz]
   # 1 sigma error of the sample held across such a gap, in the covariance: m/s^2 and rad/s (2.0 and 0.5, about
   # OT-MPC's acceleration bound and the manoeuvres' rates, ride out a 1.5 s IMU dropout on vision in the orbit
-  # test). [measured here: 0 = off by default; in the daemon a frame can be processed before the IMU samples up
-  # to its time arrive, and with 2.0 / 0.5 the VIO flight kept the object in view 47-96 % (3 runs) against
-  # 96 % (2 runs) without: docs/results/vio.md]
+  # test). [measured here: 0 = off by default; with 2.0 / 0.5 the VIO flight kept the object in view 47-96 %
+  # (3 runs) against 96 % (2 runs) without, not explained by IMU gaps (none in the daemon): docs/results/vio.md]
   gap_accel_std_m_s2: 0.0
   gap_gyro_std_rad_s: 0.0
 

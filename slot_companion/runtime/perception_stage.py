@@ -129,7 +129,7 @@ class PerceptionStage:
             obs = ObjectObservation(meas.z_c_m, meas.V_c_m2, R_w_c, p_cam, float(meas.range_m))
         feats = self.feature_map.points_w_m()
         if self.vio is not None:
-            info["vio_imu_rejected"] = self.vio.n_rejected_imu
+            info["vio_imu_rejected"], info["vio_imu_gaps"] = self.vio.n_rejected_imu, self.vio.n_imu_gaps
         return PerceptionSnapshot(float(frame.t_s), obs, vo_est, np.array(feats, copy=True), info, errors,
                                   time.perf_counter() - c0)  # fmt: skip
 

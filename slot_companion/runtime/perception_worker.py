@@ -163,7 +163,9 @@ def _main(config, camera_url: str, state, send, stop, stride, imu: ImuRing) -> N
             if stage.vio is not None and not started and stage.vio.initialized and state_t is not None:
                 pending = [r for r in pending if r.t_s > state_t]  # before the VIO's start
             if stage.vio is not None:
-                snap.info.update(imu_samples=len(upto), imu_lost=imu_lost)
+                # imu_gap_ms: the frame's time after its newest IMU reading, which the VIO holds over that time
+                snap.info.update(imu_samples=len(upto), imu_lost=imu_lost,
+                                 imu_gap_ms=round((frame.t_s - upto[-1].t_s) * 1e3, 2) if upto else None)  # fmt: skip
             send.send(("snapshot", snap))
     except (BrokenPipeError, EOFError, KeyboardInterrupt):
         pass  # the parent is gone or stopping
