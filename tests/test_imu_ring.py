@@ -1,5 +1,6 @@
 """The IMU path of the daemon's perception process: HIGHRES_IMU decoded (FRD -> FLU, corrupt refused) and the
-shared ring that carries the readings to the perception process without ever blocking the writer."""
+shared ring that carries the readings to the perception process without ever blocking the writer; the state's
+attitude carried to each frame's time there."""
 
 from __future__ import annotations
 
@@ -47,3 +48,21 @@ def test_the_ring_hands_over_every_reading_in_order_and_counts_what_an_overrun_l
     got, seen, lost = ring.read(seen)
     assert [round(g.t_s / 0.004) for g in got] == list(range(17, 25)) and seen == 25 and lost == 12
     np.testing.assert_array_equal(got[-1].accel_m_s2, [0.0, 0.0, 9.81 + 24])
+
+
+def test_the_camera_attitude_is_carried_to_the_frame_time_by_the_rates():
+    """The state the perception process holds is stamped at another time than its frame: during a gimbal sweep
+    (2 rad/s) 30 ms are 0.06 rad, which made the VIO's gate refuse frame after frame. Its attitude and gimbal are
+    carried to the frame's time, either way, at most FRAME_STATE_MAX_DT_S."""
+    from slot_companion.geometry import euler_to_quat, quat_to_euler
+    from slot_companion.runtime.perception_worker import FRAME_STATE_MAX_DT_S, attitude_at_frame
+
+    q0 = euler_to_quat(0.0, 0.0, 0.3)
+    q, g = attitude_at_frame(q0, [0.5], [0.0, 0.0, 1.0], [2.0], -0.03)  # the frame 30 ms before the state
+    np.testing.assert_allclose(g, [0.44], atol=1e-12)
+    np.testing.assert_allclose(quat_to_euler(q), [0.0, 0.0, 0.27], atol=1e-9)
+    q, g = attitude_at_frame(q0, [0.5], [0.0, 0.0, 1.0], [2.0], 1.0)  # clipped
+    np.testing.assert_allclose(g, [0.5 + 2.0 * FRAME_STATE_MAX_DT_S], atol=1e-12)
+    q, g = attitude_at_frame(q0, [0.5], [0.0, 0.0, 1.0], [2.0], float("nan"))  # unknown state time: as it is
+    np.testing.assert_allclose(g, [0.5])
+    np.testing.assert_allclose(q, q0)

@@ -24,11 +24,27 @@ import time
 
 import numpy as np
 
+from ..geometry import quat_from_axis_angle, quat_mul, quat_normalize
 from ..mavlink.convert import ImuReading
 
 STATE_WAIT_S = 0.05  # s the child waits for a first vehicle state before dropping a frame
 IMU_RING = 1024  # IMU readings (4 s at 250 Hz) the child may fall behind before the oldest are lost
 IMU_PENDING_MAX = 2 * IMU_RING  # readings kept for frames to come (a stalled camera): the oldest go first
+FRAME_STATE_MAX_DT_S = 0.1  # s: the state's attitude and gimbal are carried to its frame's time over at most this
+
+
+def attitude_at_frame(q_wb, gimbal_rad, omega_b_rad_s, gimbal_rate_rad_s, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The attitude q_wb and gimbal angles (rad) carried by ``dt_s`` (s, frame time - state time, either sign,
+    clipped to +-FRAME_STATE_MAX_DT_S; 0 when not finite) at the body rates (FLU, rad/s) and gimbal rates: the
+    camera's rotation at the frame, which the state, stamped at another time, is not while the gimbal sweeps
+    (up to 2 rad/s: 0.06 rad in 30 ms, beyond the VIO's gate). The position stays the state's (the VO / VIO
+    starts carry it with the state's time)."""
+    dt = float(np.clip(dt_s, -FRAME_STATE_MAX_DT_S, FRAME_STATE_MAX_DT_S)) if math.isfinite(dt_s) else 0.0
+    q, w = np.asarray(q_wb, float), np.asarray(omega_b_rad_s, float)
+    rate = float(np.linalg.norm(w))
+    if dt != 0.0 and rate > 0.0:
+        q = quat_normalize(quat_mul(q, quat_from_axis_angle(w / rate, rate * dt)))
+    return q, np.asarray(gimbal_rad, float) + np.asarray(gimbal_rate_rad_s, float) * dt
 
 
 class ImuRing:
@@ -64,8 +80,9 @@ class PerceptionProcess:
     def __init__(self, config, camera_url: str) -> None:
         ctx = mp.get_context("spawn")  # a fresh interpreter: no threads or sockets of the parent inherited
         self.n_g = config.gimbal.n_g
-        # valid flag, pos, q_wb, gimbal angles, velocity, the state's time on the frames' clock (NaN: unknown)
-        self._state = ctx.Array("d", 1 + 3 + 4 + self.n_g + 3 + 1)
+        # valid flag, pos, q_wb, gimbal angles, velocity, the state's time on the frames' clock (NaN: unknown),
+        # body rates, gimbal rates
+        self._state = ctx.Array("d", 1 + 3 + 4 + self.n_g + 3 + 1 + 3 + self.n_g)
         self.imu = ImuRing(ctx)
         self._recv, send = ctx.Pipe(duplex=False)
         self._stop = ctx.Event()
@@ -81,11 +98,14 @@ class PerceptionProcess:
     def fileno(self) -> int:
         return self._recv.fileno()
 
-    def set_state(self, pos_w_m, q_wb, gimbal_rad, vel_w_m_s=(0.0, 0.0, 0.0), t_s: float = math.nan) -> None:
-        """The vehicle state the next frame is perceived with (ignored unless finite), and its time ``t_s`` on the
-        frames' clock (NaN when unknown): the child may be behind its camera, and starts the VO / VIO with it."""
-        v = np.concatenate([[1.0], pos_w_m, q_wb, gimbal_rad, vel_w_m_s, [t_s]]).astype(float)
-        if v.shape[0] != len(self._state) or not np.all(np.isfinite(v[:-1])):
+    def set_state(self, pos_w_m, q_wb, gimbal_rad, vel_w_m_s=(0.0, 0.0, 0.0), t_s: float = math.nan,
+                  omega_b_rad_s=(0.0, 0.0, 0.0), gimbal_rate_rad_s=None) -> None:  # fmt: skip
+        """The vehicle state the next frame is perceived with (ignored unless finite), its time ``t_s`` on the
+        frames' clock (NaN when unknown), and its rates (body FLU, gimbal joints): the child may be behind its
+        camera, carries the attitude to each frame's time (:func:`attitude_at_frame`), starts the VO / VIO with it."""
+        rates = np.zeros(self.n_g) if gimbal_rate_rad_s is None else gimbal_rate_rad_s
+        v = np.concatenate([[1.0], pos_w_m, q_wb, gimbal_rad, vel_w_m_s, [t_s], omega_b_rad_s, rates]).astype(float)
+        if v.shape[0] != len(self._state) or not np.all(np.isfinite(np.delete(v, 11 + self.n_g))):
             return
         with self._state.get_lock():
             self._state[:] = v.tolist()
@@ -158,7 +178,9 @@ def _main(config, camera_url: str, state, send, stop, stride, imu: ImuRing) -> N
             upto, pending = pending[:k], pending[k:]
             state_t = float(s[11 + n_g]) if math.isfinite(s[11 + n_g]) else None
             started = stage.vio is not None and stage.vio.initialized
-            snap = stage.process(frame, s[1:4], s[4:8], s[8:8 + n_g], imu=upto, vel_w_m_s=s[8 + n_g:11 + n_g],
+            q, gimbal = attitude_at_frame(s[4:8], s[8:8 + n_g], s[12 + n_g:15 + n_g], s[15 + n_g:15 + 2 * n_g],
+                                          frame.t_s - (math.nan if state_t is None else state_t))  # fmt: skip
+            snap = stage.process(frame, s[1:4], q, gimbal, imu=upto, vel_w_m_s=s[8 + n_g:11 + n_g],
                                  state_t_s=state_t)  # fmt: skip
             if stage.vio is not None and not started and stage.vio.initialized and state_t is not None:
                 pending = [r for r in pending if r.t_s > state_t]  # before the VIO's start

@@ -212,7 +212,8 @@ class ControlLoop:
                 state = self.telemetry.vehicle_state()
                 if state is not None and self.perception_worker is not None:
                     self.perception_worker.set_state(state.pos_w_m, state.q_wb, state.gimbal_angles_rad,
-                                                     state.vel_w_m_s, self._on_frame_clock(state.t_s))  # fmt: skip
+                                                     state.vel_w_m_s, self._on_frame_clock(state.t_s),
+                                                     state.omega_b_rad_s, state.gimbal_rates_rad_s)  # fmt: skip
                 t_plan = now + self.cfg.runtime.solve_time_s  # the instant this cycle's output reaches the wire
                 ages = None
                 if state is not None:
