@@ -55,6 +55,31 @@ def test_no_state_gives_no_setpoint(pipe):
     assert out.status["object"]["seen"] is False
 
 
+def test_a_hold_begun_at_speed_brakes_smoothly_and_stays_where_it_stopped(pipe):
+    """The search's hold, begun at 1.5 m/s (and sinking 0.3 m/s): a reference the whole-body NMPC can follow, from
+    the pose and velocity it began with, braking at HOLD_BRAKE_M_S2 to the stopping point, then still; never a
+    step back to where it began (which it braked and came back to at full tilt: a CI run's altitude failsafe)."""
+    from slot_companion.localization.state_source import NavState
+    from slot_companion.runtime.pipeline import HOLD_BRAKE_M_S2
+
+    pipe.reset()
+    p0, v0 = np.array([1.0, 2.0, 1.2]), np.array([1.5, 0.0, -0.3])
+    nav = NavState(0.0, p0, v0, euler_to_quat(0.0, 0.0, 0.0))
+    dt, n = pipe.low_level.dt_s, pipe.low_level.N
+    path, vel, _ = pipe._search(0.0, nav, 0.0, "search")
+    np.testing.assert_allclose(path[0], p0)
+    np.testing.assert_allclose(vel[0], v0)
+    t_stop = np.linalg.norm(v0) / HOLD_BRAKE_M_S2
+    stop = p0 + 0.5 * v0 * t_stop
+    tau = np.arange(n + 1) * dt
+    k = int(np.searchsorted(tau, 0.5 * t_stop))
+    np.testing.assert_allclose(np.linalg.norm(vel[k]), np.linalg.norm(v0) - HOLD_BRAKE_M_S2 * tau[k], atol=1e-9)
+    later, later_vel, _ = pipe._search(t_stop + 0.1, nav, 0.0, "search")  # the hold remembers where it began
+    np.testing.assert_allclose(later, np.tile(stop, (n + 1, 1)), atol=1e-12)
+    assert np.all(later_vel == 0.0)
+    pipe.reset()
+
+
 def test_state_without_frames_holds_position_and_searches(pipe):
     pipe.reset()
     for k in range(30):

@@ -69,6 +69,11 @@ __all__ = ["CycleInputs", "CycleOutputs", "PerceptionSnapshot", "Pipeline", "Set
 SEARCH_SWEEP_RAD_S = 0.4
 #: s, after losing the object the camera follows its extrapolated estimate this long before sweeping
 LOST_LOOK_S = 3.0
+#: m/s^2, a hold brakes from the velocity it began with at this rate, then holds where that stops it (half of
+#: OT-MPC's horizontal acceleration bound): a reference the whole-body NMPC can follow; a hold at the pose where
+#: it began, 1.3 m/s ago, was a step that it braked and came back to, at full tilt, with +0.56 / -1.2 m/s of
+#: climb and sink on the way (the minimum-altitude failsafe in a CI run)
+HOLD_BRAKE_M_S2 = 1.5
 #: m, height of the object's reference point assumed while searching (the SITL robot's centre)
 SEARCH_TARGET_Z_M = 0.1
 #: s, each sweep begins with a look nearly straight down (at a ground point this far from below the hold, m),
@@ -191,7 +196,8 @@ class Pipeline:
         self._view_done = False  # a plan finished since the last step (reported as view_planned)
         self._view_info: dict = {}
         self._mode = "search"
-        self._hold: tuple[float, np.ndarray, float, float] | None = None  # (t_start, hold pos, azimuth 0, sweep sign)
+        # (t_start, position and velocity at the start, azimuth 0, sweep sign)
+        self._hold: tuple[float, np.ndarray, np.ndarray, float, float] | None = None
         self._lost_target: np.ndarray | None = None
         self._counts = {"cycles": 0, "frames": 0, "detections": 0, "accepted": 0, "rejected": 0, "invalid_states": 0,
                         "perception_errors": 0, "ot_failures": 0, "view_plans": 0, "view_infeasible": 0,
@@ -432,14 +438,15 @@ class Pipeline:
             self.ot_mpc.reset()
 
     def _search(self, t: float, nav: NavState, yaw: float, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Hold where the search began; the camera looks at the last estimate (lost), then nearly straight down
-        for ``NADIR_LOOK_S``, then sweeps its azimuth at the elevation of a ground point ``d_mid`` away.
+        """Hold: brake at ``HOLD_BRAKE_M_S2`` from the velocity the search began with, then stay where that stops
+        the vehicle; the camera looks at the last estimate (lost), then nearly straight down for ``NADIR_LOOK_S``,
+        then sweeps its azimuth at the elevation of a ground point ``d_mid`` away from the stop.
 
         The lost object's look target is the predictor's constant-velocity extrapolation at the height where it
         was last seen (its vertical speed, from depth noise, is not extrapolated). The sweep turns against the
         object's last bearing rate about the hold, so that it meets an object circling the vehicle within
-        2 pi / (``SEARCH_SWEEP_RAD_S`` + its rate), however fast it circles. Returns the hold path, its (zero)
-        velocity and the look target, (N+1, 3) each at the low level's dt.
+        2 pi / (``SEARCH_SWEEP_RAD_S`` + its rate), however fast it circles. Returns the hold path, its
+        velocity and the look target, (N+1, 3) each at the low level's dt; heights within OT-MPC's bounds.
         """
         oc = self.ot_mpc.cfg
         N, dt = self.low_level.N, self.low_level.dt_s
@@ -448,25 +455,33 @@ class Pipeline:
             self._lost_target = self.predictor.position_w_m  # constant-velocity extrapolation since the last sighting
             self._lost_target[2] = self.filter.position_w_m[2]
         if self._hold is None:
-            p = nav.p_w_m.copy()
-            p[2] = float(np.clip(p[2], oc.z_min_m, oc.z_max_m))
+            v = np.asarray(nav.v_w_m_s, float)
+            v = v if np.all(np.isfinite(v)) else np.zeros(3)
             sweep = 1.0
             if lost:
-                r, v = self.predictor.position_w_m[:2] - p[:2], self.predictor.velocity_w_m_s[:2]
-                sweep = -1.0 if r[0] * v[1] - r[1] * v[0] > 0.0 else 1.0  # against its bearing rate
-            self._hold = (t, p, yaw, sweep)
-        t0, hold, az0, sweep = self._hold
+                r, vo = self.predictor.position_w_m[:2] - nav.p_w_m[:2], self.predictor.velocity_w_m_s[:2]
+                sweep = -1.0 if r[0] * vo[1] - r[1] * vo[0] > 0.0 else 1.0  # against its bearing rate
+            self._hold = (t, nav.p_w_m.copy(), v, yaw, sweep)
+        t0, p0, v0, az0, sweep = self._hold
+        tau = t + np.arange(N + 1) * dt - t0
+        speed = float(np.linalg.norm(v0))
+        t_stop = speed / HOLD_BRAKE_M_S2
+        tb = np.clip(tau, 0.0, t_stop)[:, None]
+        a = v0 / t_stop if t_stop > 0.0 else np.zeros(3)  # the deceleration, along the velocity
+        path = p0 + v0 * tb - 0.5 * a * tb**2
+        path_vel = np.where(tau[:, None] < t_stop, v0 - a * tb, 0.0)
+        path[:, 2] = np.clip(path[:, 2], oc.z_min_m, oc.z_max_m)
+        hold = p0 + 0.5 * v0 * t_stop  # where the braking stops it: the sweep's centre
         if mode == "lost" and self._lost_target is not None:  # the sweep starts toward the extrapolated estimate
             az0 = math.atan2(self._lost_target[1] - hold[1], self._lost_target[0] - hold[0])
-        look = t + np.arange(N + 1) * dt - t0 - (LOST_LOOK_S if mode == "lost" else 0.0)
+        look = tau - (LOST_LOOK_S if mode == "lost" else 0.0)
         az = az0 + sweep * SEARCH_SWEEP_RAD_S * np.maximum(look - NADIR_LOOK_S, 0.0)
         r = np.where((look >= 0.0) & (look < NADIR_LOOK_S), NADIR_OFFSET_M, self.d_mid_m)
         target = np.column_stack([hold[0] + r * np.cos(az), hold[1] + r * np.sin(az),
                                   np.full(N + 1, SEARCH_TARGET_Z_M)])  # fmt: skip
         if mode == "lost" and self._lost_target is not None:
             target[look <= 0.0] = self._lost_target
-        path = np.tile(hold, (N + 1, 1))
-        return path, np.zeros_like(path), target
+        return path, path_vel, target
 
     # ------------------------------------------------------------------ status
     def _status(self, status: dict) -> dict:
