@@ -119,7 +119,8 @@ class AheadStages(Sequence):
         sup = self._supervisor
         while len(self._made) <= k:
             prev = self._made[-1] if self._made else True
-            sp = sup._shifted(self.times_s[len(self._made)], self._plan) if prev is not None else None
+            covered = prev is not None and self._plan is not None  # (never another plan than the one made with)
+            sp = sup._shifted(self.times_s[len(self._made)], self._plan) if covered else None
             self._made.append(sup._bounded(sp)[0] if sp is not None and sup._finite(sp) else None)
         return self._made[k]
 
