@@ -30,6 +30,7 @@ from .rotations import (
     quat_rotate,
     quat_to_euler,
     quat_to_rot,
+    quat_turned_by_body_rate,
     rot_to_euler,
     rot_to_quat,
     rot_x,
@@ -44,6 +45,6 @@ __all__ = [
     "flu_to_frd", "frd_to_flu", "gimbal_rotation", "look_at_w_c", "ned_to_enu", "quat_enu_flu_to_ned_frd",
     "quat_ned_frd_to_enu_flu", "rot_enu_flu_to_ned_frd", "rot_ned_frd_to_enu_flu", "view_vector",
     "euler_to_quat", "euler_to_rot", "is_rotation", "quat_conj", "quat_from_axis_angle", "quat_mul",
-    "quat_normalize", "quat_rotate", "quat_to_euler", "quat_to_rot", "rot_to_euler", "rot_to_quat",
-    "rot_x", "rot_y", "rot_z", "rotation_angle", "skew",
+    "quat_normalize", "quat_rotate", "quat_to_euler", "quat_to_rot", "quat_turned_by_body_rate", "rot_to_euler",
+    "rot_to_quat", "rot_x", "rot_y", "rot_z", "rotation_angle", "skew",
 ]

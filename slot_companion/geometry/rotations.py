@@ -108,6 +108,15 @@ def quat_from_axis_angle(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     return np.concatenate([[np.cos(half)], np.sin(half) * axis / n])
 
 
+def quat_turned_by_body_rate(q: np.ndarray, omega_b_rad_s: np.ndarray, dt_s: float) -> np.ndarray:
+    """``q`` (body to world) turned for ``dt_s`` (s, either sign) at the constant body rate ``omega_b_rad_s``."""
+    w = np.asarray(omega_b_rad_s, dtype=float)
+    rate = float(np.linalg.norm(w))
+    if dt_s == 0.0 or rate == 0.0:
+        return np.asarray(q, dtype=float)
+    return quat_normalize(quat_mul(q, quat_from_axis_angle(w / rate, rate * dt_s)))
+
+
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vector ``v`` by unit quaternion ``q`` (``R(q) @ v``)."""
     return quat_to_rot(q) @ np.asarray(v, dtype=float)

@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from ..geometry import quat_from_axis_angle, quat_mul, quat_normalize
+from ..geometry import quat_turned_by_body_rate
 from ..mavlink.convert import ImuReading
 
 STATE_WAIT_S = 0.05  # s the child waits for a first vehicle state before dropping a frame
@@ -40,10 +40,7 @@ def attitude_at_frame(q_wb, gimbal_rad, omega_b_rad_s, gimbal_rate_rad_s, dt_s: 
     (up to 2 rad/s: 0.06 rad in 30 ms, beyond the VIO's gate). The position stays the state's (the VO / VIO
     starts carry it with the state's time)."""
     dt = float(np.clip(dt_s, -FRAME_STATE_MAX_DT_S, FRAME_STATE_MAX_DT_S)) if math.isfinite(dt_s) else 0.0
-    q, w = np.asarray(q_wb, float), np.asarray(omega_b_rad_s, float)
-    rate = float(np.linalg.norm(w))
-    if dt != 0.0 and rate > 0.0:
-        q = quat_normalize(quat_mul(q, quat_from_axis_angle(w / rate, rate * dt)))
+    q = quat_turned_by_body_rate(np.asarray(q_wb, float), omega_b_rad_s, dt)
     return q, np.asarray(gimbal_rad, float) + np.asarray(gimbal_rate_rad_s, float) * dt
 
 

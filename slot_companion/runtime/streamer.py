@@ -96,11 +96,12 @@ class SetpointStreamer:
         return None
 
     def _next_stage_t(self, plan: list, k: int) -> float | None:
-        """When plan stage ``k`` + 1 is due: encoded already, or still to be read from the offered stages."""
+        """When plan stage ``k`` + 1 is due: encoded already, or (``k`` the last encoded) still to be read from the
+        offered stages."""
         if k + 1 < len(plan):
             return plan[k + 1][0]
         _, times = self._ahead
-        return times[k] if k == len(plan) - 1 and k < len(times) else None
+        return times[k] if k < len(times) else None
 
     def _encode_stage(self, plan: list, k: int) -> bool:
         """Read and encode plan stage ``k`` (= len(plan)) from the offered stages; False (no more stages) when

@@ -28,7 +28,7 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
-from ..geometry import quat_from_axis_angle, quat_mul, quat_normalize, quat_to_rot
+from ..geometry import quat_to_rot, quat_turned_by_body_rate
 from ..mavlink import convert
 from ..mavlink.position_target import MAX_ABS_POSITION_M
 from .pipeline import VehicleState
@@ -62,13 +62,9 @@ def predict_state(state: VehicleState, dt_s: float) -> VehicleState:
     dt = min(max(float(dt_s), 0.0), MAX_PREDICT_S)
     if dt == 0.0:
         return state
-    w = np.asarray(state.omega_b_rad_s, float)
-    angle = float(np.linalg.norm(w)) * dt
-    q = state.q_wb
-    if angle > 0.0:
-        q = quat_normalize(quat_mul(q, quat_from_axis_angle(w / np.linalg.norm(w), angle)))
     return dataclasses.replace(
-        state, t_s=state.t_s + dt, pos_w_m=state.pos_w_m + state.vel_w_m_s * dt, q_wb=q,
+        state, t_s=state.t_s + dt, pos_w_m=state.pos_w_m + state.vel_w_m_s * dt,
+        q_wb=quat_turned_by_body_rate(state.q_wb, state.omega_b_rad_s, dt),
         gimbal_angles_rad=state.gimbal_angles_rad + state.gimbal_rates_rad_s * dt,
     )  # fmt: skip
 
