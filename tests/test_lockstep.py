@@ -135,13 +135,15 @@ def test_object_lost_with_land_action_ends_the_run_landing():
 def test_flying_on_the_visual_inertial_estimate_holds():
     """lab_station, 4 s, naive chasing on the vision state: with the SITL's IMU, the VIO bridges the
     feature-poor views of the search (measured: ATE 1.0 cm, lost 0.03 s, no reset). Bounds with margin: VIO ATE
-    <= 5 cm, lost <= 0.1 s, no reset. (VO alone re-anchored here, 4 resets, while the search's hold was a step
-    back to where it began; since the hold brakes smoothly it holds too: ATE 1.4 cm, no reset. The VIO's own
-    bridging is shown in tests/test_vio_sitl.py.)"""
+    <= 5 cm, lost <= 0.1 s, no reset; VO alone's ATE at least 1.2x the VIO's (measured 1.38x, deterministic).
+    (VO alone re-anchored here, 4 resets, while the search's hold was a step back to where it began; since the
+    hold brakes smoothly it holds too: ATE 1.4 cm, no reset. The VIO's bridging is shown in test_vio_sitl.py.)"""
     from slot_companion.config import SITL_SENSOR_PATH
 
     base = ["runtime.state_source=vision", "ot_mpc.w_p=0"]
     vio = run_lockstep(load_config([SITL_SENSOR_PATH], [*base, "runtime.vision_estimator=vio"]), "lab_station", 4.0)
-    assert vio.exit_status is ExitStatus.COMPLETED
-    a = vio.metrics["vo"]
+    vo = run_lockstep(load_config([SITL_SENSOR_PATH], [*base, "runtime.vision_estimator=vo"]), "lab_station", 4.0)
+    assert vio.exit_status is ExitStatus.COMPLETED and vo.exit_status is ExitStatus.COMPLETED
+    a, b = vio.metrics["vo"], vo.metrics["vo"]
     assert a["frames"] >= 110 and a["resets"] == 0 and a["lost_s"] <= 0.1 and a["ate_m"] <= 0.05, a
+    assert b["ate_m"] >= 1.2 * a["ate_m"], (a, b)
