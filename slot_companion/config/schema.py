@@ -198,6 +198,8 @@ class SlMpcConfig(_Section):
     max_tilt_rad: Annotated[float, Field(gt=0.0, lt=math.pi / 2)]
     body_rate_max_rad_s: PosVec3
     thrust_min_n: NonNeg
+    z_floor_m: NonNeg
+    floor_rate_1_s: Pos
     attitude_lookahead_s: PosVec3
     gimbal_lookahead_s: Pos
     qp_solver: Literal["daqp", "qpoases", "qrqp"]
@@ -408,5 +410,9 @@ class Config(_Section):
         _rule(
             self.ot_mpc.z_min_m <= self.runtime.flight_altitude_m <= self.ot_mpc.z_max_m,
             "runtime.flight_altitude_m must lie in [ot_mpc.z_min_m, ot_mpc.z_max_m]",
+        )
+        _rule(
+            self.failsafe.min_altitude_m <= self.sl_mpc.z_floor_m < self.ot_mpc.z_min_m,
+            "sl_mpc.z_floor_m must lie in [failsafe.min_altitude_m, ot_mpc.z_min_m)",
         )
         return self

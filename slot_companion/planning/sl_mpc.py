@@ -16,10 +16,16 @@ SL-MPC's cost set (18) + (19) + velocity damping, per stage k (all weights from 
   (p - p*)^T W_pt (p - p*)       position tracking of the OT-MPC path
   (v - v*)^T W_vel (v - v*)      velocity damping relative to the path's velocity
   W_ur on [f_u - m g, M_u, alpha_g]  (thrust about hover, so the regulariser does not bias altitude)
-Bounds: |roll|, |pitch| <= max_tilt (exact polynomial form), body rates, gimbal angles and rates
+Bounds: |roll|, |pitch| <= max_tilt (exact polynomial form), body rates, gimbal angles and rates, the
+altitude floor as a barrier v_z >= -a (z - z_floor), a = ``floor_rate_1_s``: the sink rate allowed shrinks to 0
+at the floor, so the plan never needs a last-moment brake that the real vehicle, lagging, overshoots, and from
+below the floor it climbs. Where x_0 is beyond the barrier (sinking too fast, or under the floor), the bound
+starts at x_0's value and comes back at half the spare vertical acceleration, so that the QP stays feasible
 (k >= 1; x_0 is the measured state), thrust in [thrust_min, max_thrust], |M| <= max_moment,
-|alpha_g| <= accel_max. A QP step that cannot meet the state bounds (a measured body rate, tilt or gimbal
-motion beyond its bound that the bounded inputs cannot undo by the next stage) is solved again elastic:
+|alpha_g| <= accel_max. Without the floor, chasing at 1.8 m/s 0.8 m up (the OT-MPC path's z_min), the plan
+took the thrust to near its minimum for 0.15 s, and the vehicle sank 0.35 m, into the failsafe.
+A QP step that cannot meet the state bounds (a measured body rate, tilt, gimbal motion or sink
+beyond its bound that the bounded inputs cannot undo by the next stage) is solved again elastic:
 each state bound gets a slack with an exact L1 penalty, so the plan violates the bounds only as much and as
 long as it must, and comes back inside (status NOT_CONVERGED, the violation in ``extras["elastic_violation"]``);
 the inputs' bounds stay hard. Without it such a state failed every cycle until the failsafe.
@@ -100,6 +106,8 @@ class OcpBounds:
     gimbal_angle_rad: tuple[np.ndarray, np.ndarray]
     gimbal_rate_rad_s: np.ndarray
     max_tilt_rad: float
+    z_floor_m: float
+    floor_rate_1_s: float
 
     @classmethod
     def from_config(cls, cfg: Config) -> OcpBounds:
@@ -112,6 +120,8 @@ class OcpBounds:
             gimbal_angle_rad=(np.array([j.min_rad for j in joints]), np.array([j.max_rad for j in joints])),
             gimbal_rate_rad_s=np.array([j.rate_max_rad_s for j in joints]),
             max_tilt_rad=cfg.sl_mpc.max_tilt_rad,
+            z_floor_m=cfg.sl_mpc.z_floor_m,
+            floor_rate_1_s=cfg.sl_mpc.floor_rate_1_s,
         )
 
 
@@ -188,6 +198,7 @@ class WholeBodyOcp:
             x = xs[k]
             g.append(ca.vertcat(x[L.rate], x[L.gimbal_angle], x[L.gimbal_rate]))
             g.append(model.tilt_margins(x, self.bounds.max_tilt_rad))
+            g.append(self._floor_barrier(x))
         w = ca.vec(U)
         r = ca.vertcat(*residuals)
         p = ca.vertcat(x0_sym, ca.vec(P))
@@ -226,11 +237,17 @@ class WholeBodyOcp:
                 QP_OPTIONS[cfg.sl_mpc.qp_solver],
             )  # fmt: skip
 
-        # constraint bounds per stage k = 1..N: body rates, gimbal angles and rates, tilt margins <= 0
+        # constraint bounds per stage k = 1..N: body rates, gimbal angles and rates, tilt margins <= 0, the floor's
+        # barrier v_z + a z >= a z_floor (its bound is set per solve)
         b = self.bounds
-        lbg_k = np.concatenate([-b.body_rate_rad_s, b.gimbal_angle_rad[0], -b.gimbal_rate_rad_s, -np.inf * np.ones(4)])
-        ubg_k = np.concatenate([b.body_rate_rad_s, b.gimbal_angle_rad[1], b.gimbal_rate_rad_s, np.zeros(4)])
+        rates, angles = (-b.body_rate_rad_s, b.body_rate_rad_s), b.gimbal_angle_rad
+        lbg_k = np.concatenate([rates[0], angles[0], -b.gimbal_rate_rad_s, np.full(4, -np.inf), [0.0]])
+        ubg_k = np.concatenate([rates[1], angles[1], b.gimbal_rate_rad_s, np.zeros(4), [np.inf]])
         self._lbg, self._ubg = np.tile(lbg_k, N), np.tile(ubg_k, N)
+        self._floor_rows = np.arange(N) * lbg_k.size + lbg_k.size - 1
+        # from beyond the barrier, its bound comes back at half the spare vertical acceleration (m/s^2) per stage
+        spare_m_s2 = b.thrust_n[1] / model.mass_kg - model.gravity_m_s2
+        self._floor_recovery_m_s = 0.5 * spare_m_s2 * self.dt_s * np.arange(1, N + 1)
         u_lb = np.concatenate([[b.thrust_n[0]], -b.moment_n_m, -b.gimbal_accel_rad_s2])
         u_ub = np.concatenate([[b.thrust_n[1]], b.moment_n_m, b.gimbal_accel_rad_s2])
         self.u_bounds = (u_lb, u_ub)
@@ -239,6 +256,11 @@ class WholeBodyOcp:
         self._at_rp, self._at_yaw = self._lookahead(la[0]), self._lookahead(la[2])
         self._at_gimbal = self._lookahead(cfg.sl_mpc.gimbal_lookahead_s)
         self.reset()
+
+    def _floor_barrier(self, x):
+        """v_z + a z (m/s) of state ``x`` (numpy or CasADi): the altitude floor's barrier row."""
+        L = self.model.layout
+        return x[L.vel][2] + self.bounds.floor_rate_1_s * x[L.pos][2]
 
     # ------------------------------------------------------------------ warm start
     def reset(self) -> None:
@@ -305,6 +327,9 @@ class WholeBodyOcp:
 
         U, warm = self._input_guess(elapsed_s)
         lbw, ubw = self._lbw, self._ubw
+        lbg = self._lbg.copy()
+        lbg[self._floor_rows] = np.minimum(self.bounds.floor_rate_1_s * self.bounds.z_floor_m,
+                                           self._floor_barrier(x0) + self._floor_recovery_m_s)  # fmt: skip
         w = np.clip(U.ravel(), lbw, ubw)
         p = np.concatenate([x0, ref.ravel()])
         lam_a, lam_x = (self._lam_g, self._lam_x) if warm and self._lam_g is not None else (None, None)
@@ -314,7 +339,7 @@ class WholeBodyOcp:
                 _, H, grad, g, A = self._qp_data(w, p)
                 g = g.full().ravel()
                 qp_args = {"h": H, "g": grad, "a": A,
-                           "lba": self._lbg - g, "uba": self._ubg - g, "lbx": lbw - w, "ubx": ubw - w}  # fmt: skip
+                           "lba": lbg - g, "uba": self._ubg - g, "lbx": lbw - w, "ubx": ubw - w}  # fmt: skip
                 if lam_a is not None:
                     qp_args["lam_a0"], qp_args["lam_x0"] = lam_a, lam_x
                 sol = self.qpsol(**qp_args)
@@ -356,7 +381,7 @@ class WholeBodyOcp:
         u0 = Us[0].copy()
         extras = self._setpoints(Xs, Us)
         if elastic >= 0.0:
-            extras["elastic_violation"] = elastic  # sum of the slacks (rad/s, rad, tilt margins) of the elastic step
+            extras["elastic_violation"] = elastic  # sum of the slacks (rad/s, rad, tilt margins, m) of the elastic step
         if cost is not None:
             extras["cost"] = cost
         return PlanResult(
