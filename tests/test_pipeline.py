@@ -98,7 +98,7 @@ def test_state_without_frames_holds_position_and_searches(pipe):
 def test_lost_object_look_target_keeps_its_height_and_the_sweep_turns_against_its_motion(pipe):
     """Lost while circling the vehicle counter-clockwise: look at its extrapolation (at the height where it was
     seen, not the predictor's vertical drift), then nearly straight down, then sweep clockwise, to meet it
-    instead of chasing it."""
+    instead of chasing it, from half the field of view ahead of the estimate (counter-clockwise of it)."""
     from slot_companion.localization.state_source import NavState
     from slot_companion.runtime.pipeline import LOST_LOOK_S, NADIR_LOOK_S, NADIR_OFFSET_M, SEARCH_SWEEP_RAD_S
 
@@ -110,17 +110,18 @@ def test_lost_object_look_target_keeps_its_height_and_the_sweep_turns_against_it
     _, _, target = pipe._search(0.0, nav, 0.0, "lost")
     assert np.allclose(target[0], [2.0, 0.0, 0.1])
     _, _, target = pipe._search(LOST_LOOK_S + 0.5, nav, 0.0, "lost")  # the sweep begins with a look below
-    assert np.allclose(target[0], [NADIR_OFFSET_M, 0.0, 0.1])
+    lead = pipe.half_hfov_rad  # the sweep's start, ahead of the estimate (at azimuth 0) in its motion
+    assert np.allclose(target[0], [NADIR_OFFSET_M * np.cos(lead), NADIR_OFFSET_M * np.sin(lead), 0.1])
     t = LOST_LOOK_S + NADIR_LOOK_S + 2.0
     _, _, target = pipe._search(t, nav, 0.0, "lost")
     az = np.arctan2(target[0, 1], target[0, 0])
-    assert np.isclose(az, -SEARCH_SWEEP_RAD_S * 2.0, atol=1e-6), az  # clockwise from the lost estimate
+    assert np.isclose(az, lead - SEARCH_SWEEP_RAD_S * 2.0, atol=1e-6), az  # clockwise, from ahead
     assert np.isclose(np.linalg.norm(target[0, :2]), pipe.d_mid_m)
     pipe.predictor._x[3:] = [0.0, -1.0, 0.0]  # clockwise instead: the sweep turns counter-clockwise
     pipe._hold = None
     pipe._search(0.0, nav, 0.0, "lost")
     _, _, target = pipe._search(t, nav, 0.0, "lost")
-    assert np.isclose(np.arctan2(target[0, 1], target[0, 0]), SEARCH_SWEEP_RAD_S * 2.0, atol=1e-6)
+    assert np.isclose(np.arctan2(target[0, 1], target[0, 0]), SEARCH_SWEEP_RAD_S * 2.0 - lead, atol=1e-6)
     pipe.reset()
 
 

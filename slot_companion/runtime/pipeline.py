@@ -29,9 +29,10 @@ One :meth:`Pipeline.step` (frames: world ENU, body FLU, quaternions w x y z):
    (a failed solve: the previous path shifted, for up to ``failsafe.max_consecutive_solver_failures``
    cycles, then a position hold). The view planner at ``runtime.view_planner_rate_hz`` on that path
    and the feature map -> view sequence c_k* (shifted by the elapsed time between planning calls).
-   Object never seen (``search``) or lost (``lost``): hold the position where that began; the camera
-   looks at the predictor's constant-velocity extrapolation for ``LOST_LOOK_S`` (lost), then sweeps
-   its azimuth at ``SEARCH_SWEEP_RAD_S`` at the elevation of a point on the ground ``d_mid`` away.
+   Object never seen (``search``) or lost (``lost``): brake at ``HOLD_BRAKE_M_S2`` and hold where that
+   stops; the camera looks at the predictor's constant-velocity extrapolation for ``LOST_LOOK_S`` (lost),
+   nearly straight down, then sweeps its azimuth at ``SEARCH_SWEEP_RAD_S`` at the elevation of a point on
+   the ground ``d_mid`` away, from half a field of view ahead of the estimate (lost) and against its motion.
 6. SL-MPC (20) on path + views, or PAMPC (``runtime.low_level: pampc``) on the path + the predicted
    object (the look target while searching) -> attitude, body rates, thrust, gimbal; the supervisor
    turns that into a finite, bounded :class:`Setpoint` (fallbacks on failure).
@@ -65,8 +66,10 @@ from .supervisor import Setpoint, Supervisor, resample_rows
 
 __all__ = ["CycleInputs", "CycleOutputs", "PerceptionSnapshot", "Pipeline", "Setpoint", "VehicleState"]
 
-#: rad/s, azimuth sweep of the camera while searching for the object (a full turn in ~16 s)
-SEARCH_SWEEP_RAD_S = 0.4
+#: rad/s, azimuth sweep of the camera while searching for the object: a full turn in ~7.9 s; an object crosses the
+#: 70 deg field of view in 1.5 s (~45 frames). At 0.4 rad/s (16 s a turn) a CI run's object, back from its dash 2 m
+#: from the hold, had walked 4.5 m off, beyond the detector's reach (a 0.2 m tag), before the sweep came round
+SEARCH_SWEEP_RAD_S = 0.8
 #: s, after losing the object the camera follows its extrapolated estimate this long before sweeping
 LOST_LOOK_S = 3.0
 #: m/s^2, a hold brakes from the velocity it began with at this rate, then holds where that stops it (half of
@@ -158,6 +161,7 @@ class Pipeline:
         self.supervisor = Supervisor(config)
         oc = config.ot_mpc
         self.d_mid_m = 0.5 * (oc.d_min_m + oc.d_max_m)
+        self.half_hfov_rad = math.atan2(0.5 * config.camera.width_px, config.camera.fx_px)
         self.plan_period_s = 1.0 / config.runtime.view_planner_rate_hz
         self.reset()
 
@@ -440,7 +444,11 @@ class Pipeline:
     def _search(self, t: float, nav: NavState, yaw: float, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Hold: brake at ``HOLD_BRAKE_M_S2`` from the velocity the search began with, then stay where that stops
         the vehicle; the camera looks at the last estimate (lost), then nearly straight down for ``NADIR_LOOK_S``,
-        then sweeps its azimuth at the elevation of a ground point ``d_mid`` away from the stop.
+        then sweeps its azimuth at the elevation of a ground point ``d_mid`` away from the stop. A lost object's
+        sweep starts half the horizontal field of view ahead of the extrapolated estimate in the object's
+        direction of motion, so that the first view covers the estimate and the stretch ahead of it (the
+        extrapolation lags an object whose velocity it had not yet learned: in a CI run the object, just
+        started, was 40 deg ahead, and a sweep from the estimate turned the long way round to it).
 
         The lost object's look target is the predictor's constant-velocity extrapolation at the height where it
         was last seen (its vertical speed, from depth noise, is not extrapolated). The sweep turns against the
@@ -472,8 +480,9 @@ class Pipeline:
         path_vel = np.where(tau[:, None] < t_stop, v0 - a * tb, 0.0)
         path[:, 2] = np.clip(path[:, 2], oc.z_min_m, oc.z_max_m)
         hold = p0 + 0.5 * v0 * t_stop  # where the braking stops it: the sweep's centre
-        if mode == "lost" and self._lost_target is not None:  # the sweep starts toward the extrapolated estimate
-            az0 = math.atan2(self._lost_target[1] - hold[1], self._lost_target[0] - hold[0])
+        if mode == "lost" and self._lost_target is not None:  # the sweep starts ahead of the extrapolated estimate
+            d = self._lost_target[:2] - hold[:2]
+            az0 = math.atan2(d[1], d[0]) - sweep * self.half_hfov_rad
         look = tau - (LOST_LOOK_S if mode == "lost" else 0.0)
         az = az0 + sweep * SEARCH_SWEEP_RAD_S * np.maximum(look - NADIR_LOOK_S, 0.0)
         r = np.where((look >= 0.0) & (look < NADIR_LOOK_S), NADIR_OFFSET_M, self.d_mid_m)
