@@ -865,7 +865,7 @@ def _check_pilot_flight(cfg, f: FlightView, seen: dict) -> None:
 
 # ------------------------------------------------------------------------------------------ flight 3: load
 LOAD_S = (9.0, 19.0)  # sim s: one busy process per core (other software on the onboard computer), from / until
-LOAD_DURATION_S = 22.0  # s tracking in OFFBOARD (to ~25 s sim), then land
+LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (to ~28 s sim: leaving overload may take 2 windows), then land
 
 
 def _load_script(clock: GcsClock, stop: threading.Event, seen: dict) -> None:
@@ -932,8 +932,9 @@ async def test_a_busy_process_per_core_sheds_perception_and_views_and_the_stream
         report["overloaded_share_of_load"] = round(float(np.mean(under)), 3)
         assert np.mean(under) >= 0.9, report
         assert c["frames_shed"] > 0, report
-        # given up after the load (measured 0.7-0.9 s after it on a quiet machine, 4.5 s in a CI run whose machine
-        # was near the threshold without the load: it was overloaded at 2.8-6.8 s and 7.8 s before the load too)
+        # given up after the load (measured 1.27-1.34 s after it on a quiet machine with leave_windows 2, 0.7-0.9 s
+        # with 1; 4.5 s, with 1, in a CI run whose machine was near the threshold without the load: it was
+        # overloaded at 2.8-6.8 s and 7.8 s before the load too)
         assert any(t > off for t in cleared), report
         report["overload_given_up_after_load_s"] = round(min(t for t in cleared if t > off) - off, 2)
         # the stream: its rate under load, and no tracking setpoint on the wire longer than the re-send bound

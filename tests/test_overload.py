@@ -25,6 +25,20 @@ def test_a_late_window_enters_overload_and_a_quiet_one_leaves_it():
     assert m.transitions == 2
 
 
+def test_leaving_needs_leave_windows_of_quiet_ticks():
+    """leave_windows 2: one quiet window between loaded ones (what shedding does under a load still there)
+    stays in overload; two windows' worth of quiet ticks leave it."""
+    m = OverloadMonitor(100.0, 1.0, 0.3, 0.1, leave_windows=2)
+    _feed(m, 1, 100)
+    assert m.overloaded
+    assert _feed(m, 0, 100) == [] and m.overloaded  # one quiet window: still in
+    assert _feed(m, 1, 50) == [] and m.overloaded  # loaded again
+    left = [i for i in range(300) if m.tick(False) is not None]
+    # out once the window has been at most 10 % late for 101 ticks: 90 quiet ticks after the load, + 100
+    assert left == [189] and not m.overloaded
+    assert load_config([]).runtime.overload.leave_windows == 2
+
+
 def test_each_state_is_judged_on_a_full_window_of_its_own():
     m = OverloadMonitor(100.0, 1.0, 0.3, 0.1)
     _feed(m, 1, 100)  # all late: in

@@ -213,6 +213,7 @@ runtime:
     enter_late_fraction: 0.5      # late ticks (skipped, or woken > half a period late) that enter overload: half
                                   # the control ticks lost [chosen: above a quiet 20 s fly here, 8-43 % per second]
     leave_late_fraction: 0.3      # at most this many late in a window leaves it [chosen: hysteresis, below that]
+    leave_windows: 2              # ... in every window over this many windows' worth of ticks [chosen: one quiet window under load flickered in a CI run]
     view_rate_divisor: 4          # overloaded: view planner at view_planner_rate_hz / this [chosen: hand-set]
     frame_stride: 2               # overloaded: perceive every this-th camera frame [chosen: hand-set]
 

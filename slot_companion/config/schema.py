@@ -289,6 +289,7 @@ class OverloadConfig(_Section):
     window_s: Pos
     enter_late_fraction: Annotated[float, Field(gt=0.0, le=1.0)]
     leave_late_fraction: Annotated[float, Field(ge=0.0, lt=1.0)]
+    leave_windows: PosInt
     view_rate_divisor: PosInt
     frame_stride: PosInt
 

@@ -3,8 +3,10 @@
 Each control tick reports whether it was late: the worker was still busy with the previous cycle (the tick
 skipped), or the event loop woke the tick more than half a period after its time. Over the last
 ``window_s`` of ticks, a late fraction of ``enter_late_fraction`` or more enters overload; once in
-overload, a full window with at most ``leave_late_fraction`` late leaves it (hysteresis, so the state does
-not flicker).
+overload, ``leave_windows`` windows' worth of ticks over which every full window had at most
+``leave_late_fraction`` late leave it (hysteresis and a dwell, so the state does not flicker: what overload
+sheds makes the ticks less late, and a single quiet window under a load that is still there left overload,
+to enter it again 1 s later, in a CI run).
 
 What overload changes is the supervisor's defined degradation (:class:`~.scheduler.ControlLoop` applies
 it): the view planner runs at 1 / ``view_rate_divisor`` of ``runtime.view_planner_rate_hz`` (its views are
@@ -29,20 +31,25 @@ class OverloadChange:
 
 class OverloadMonitor:
     def __init__(self, control_rate_hz: float, window_s: float, enter_late_fraction: float,
-                 leave_late_fraction: float) -> None:  # fmt: skip
+                 leave_late_fraction: float, leave_windows: int = 1) -> None:  # fmt: skip
         if not 0.0 <= leave_late_fraction < enter_late_fraction <= 1.0:
             raise ValueError("need 0 <= leave_late_fraction < enter_late_fraction <= 1")
+        if leave_windows < 1:
+            raise ValueError("need leave_windows >= 1")
         self.n = max(1, round(window_s * control_rate_hz))
         self.enter, self.leave = enter_late_fraction, leave_late_fraction
+        self._leave_ticks = (leave_windows - 1) * self.n + 1  # consecutive quiet full windows' ends to leave
         self._late: deque[bool] = deque(maxlen=self.n)
         self._count = 0
+        self._quiet = 0
         self.overloaded = False
         self.transitions = 0
 
     @classmethod
     def from_config(cls, cfg) -> OverloadMonitor:
         o = cfg.runtime.overload
-        return cls(cfg.runtime.control_rate_hz, o.window_s, o.enter_late_fraction, o.leave_late_fraction)
+        return cls(cfg.runtime.control_rate_hz, o.window_s, o.enter_late_fraction, o.leave_late_fraction,
+                   o.leave_windows)  # fmt: skip
 
     @property
     def late_fraction(self) -> float:
@@ -58,10 +65,11 @@ class OverloadMonitor:
         if len(self._late) < self.n:
             return None
         f = self.late_fraction
-        if (not self.overloaded and f >= self.enter) or (self.overloaded and f <= self.leave):
+        self._quiet = self._quiet + 1 if self.overloaded and f <= self.leave else 0
+        if (not self.overloaded and f >= self.enter) or self._quiet >= self._leave_ticks:
             self.overloaded = not self.overloaded
             self.transitions += 1
             self._late.clear()  # judge the new state on a window of its own
-            self._count = 0
+            self._count = self._quiet = 0
             return OverloadChange(self.overloaded, f)
         return None
