@@ -125,6 +125,28 @@ def test_lost_object_look_target_keeps_its_height_and_the_sweep_turns_against_it
     pipe.reset()
 
 
+def test_the_altitude_floor_holds_on_the_autopilots_height_when_flying_on_vision(pipe, monkeypatch):
+    """Flown on vision, the plan's floor (in the vision frame) is raised by how far the vision estimate is above
+    the autopilot's own height, never lowered: on the lower of the two, the floor holds."""
+    from slot_companion.localization.visual_odometry import VoEstimate
+
+    floors = []
+    real = pipe.low_level.solve
+    monkeypatch.setattr(pipe.low_level, "solve", lambda *a, **kw: floors.append(kw["z_floor_m"]) or real(*a, **kw))
+    monkeypatch.setattr(pipe, "cfg", CFG.model_copy(update={"runtime": CFG.runtime.model_copy(
+        update={"state_source": "vision"})}))  # fmt: skip
+    pipe.reset()
+    for k, vision_z in enumerate((1.2, 0.9)):  # the autopilot at 1.0 m: vision 0.2 m above it, then 0.1 m below
+        t = k * DT
+        pipe._vo_est = VoEstimate(t, np.array([0.0, 0.0, vision_z]), np.eye(3), np.zeros(3), np.eye(6) * 1e-4, None,
+                                  100, 100, False, 0, 0, 100, np.zeros((0, 3)), inertial=True)  # fmt: skip
+        out = pipe.step(CycleInputs(t, _state(t, (0.0, 0.0, 1.0)), None))
+        assert out.status["nav"]["source"] == "vision" and out.status["nav"]["valid"]
+    assert np.allclose(floors, [CFG.sl_mpc.z_floor_m + 0.2, CFG.sl_mpc.z_floor_m]), floors
+    pipe._vo_est = None
+    pipe.reset()
+
+
 def _failed_like(res: PlanResult, nan: bool) -> PlanResult:
     if nan:  # "usable" but with a NaN setpoint: must not pass
         extras = dict(res.extras, q_wb_sp=np.full(4, np.nan))

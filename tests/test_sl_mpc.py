@@ -132,30 +132,33 @@ def test_outputs_stay_finite_and_in_bounds_from_hard_states(mpc1):
     assert clipped > 0  # some of these needed clipping, and said so
 
 
+FLOOR_M = load_config().sl_mpc.z_floor_m
+
+
 def _sink_plan(over, z0_m, vz_m_s):
-    """Converged plan from (0, 0, z0) moving at vz, toward a path 0.5 m up that steps 3 m sideways (a fast
-    tilt), its velocity that of the step."""
+    """Converged plan from (0, 0, z0) moving at vz, toward a path 0.15 m under the default floor that steps 3 m
+    sideways (a fast tilt)."""
     mpc = SlMpc(load_config([], ["sl_mpc.mode=converge", *over]))
     x = mpc.model.hover_state(np.array([0.0, 0.0, z0_m]), 0.0, np.array([0.4]))
     x[9] = vz_m_s
-    path = np.tile([3.0, 0.0, 0.5], (mpc.N + 1, 1))
+    path = np.tile([3.0, 0.0, FLOOR_M - 0.15], (mpc.N + 1, 1))
     return mpc, mpc.solve(0.0, x, path, np.tile(_view(0.0, -0.5), (mpc.N, 1)))
 
 
 def test_the_plan_keeps_above_the_altitude_floor_and_from_below_does_not_sink():
-    """The path 0.15 m under sl_mpc.z_floor_m (0.65 m), the vehicle 0.8 m up sinking at 1 m/s: the plan keeps
-    z >= z_floor, and from stage 2 on (its bound recovering from x_0's value) the barrier v_z >= -a (z - z_floor);
-    measured: lowest 0.72 m. Without the floor the same plan goes down to 0.52 m. From below (0.4 m, sinking at
-    0.2 m/s) the plan climbs: measured 0.41 m at stage 1, 0.45 m at 2."""
-    mpc, res = _sink_plan([], 0.8, -1.0)
+    """The path 0.15 m under sl_mpc.z_floor_m (0.75 m), the vehicle 0.15 m above it sinking at 1 m/s: the plan
+    keeps z >= z_floor, and from stage 2 on (its bound recovering from x_0's value) the barrier
+    v_z >= -a (z - z_floor); measured: lowest 0.07 m above the floor. Without the floor the same plan goes 0.14 m
+    under it. From 0.35 m under the floor, sinking at 0.2 m/s, the plan climbs."""
+    mpc, res = _sink_plan([], FLOOR_M + 0.15, -1.0)
     s = mpc.cfg.sl_mpc
     z, vz = res.x_pred[:, 2], res.x_pred[:, 9]
     assert res.status is PlanStatus.OK, res.message
     assert np.min(z[1:]) >= s.z_floor_m - 1e-6, z
     assert np.min(vz[2:] + s.floor_rate_1_s * (z[2:] - s.z_floor_m)) >= -1e-6, (z, vz)
-    _, free = _sink_plan(["failsafe.min_altitude_m=0.0", "sl_mpc.z_floor_m=0.0"], 0.8, -1.0)
+    _, free = _sink_plan(["failsafe.min_altitude_m=0.0", "sl_mpc.z_floor_m=0.0"], FLOOR_M + 0.15, -1.0)
     assert free.status is PlanStatus.OK and np.min(free.x_pred[1:, 2]) < s.z_floor_m - 0.1, free.x_pred[:, 2]
-    mpc, res = _sink_plan([], 0.4, -0.2)
+    mpc, res = _sink_plan([], FLOOR_M - 0.35, -0.2)
     assert res.status is PlanStatus.OK and np.all(np.diff(res.x_pred[:4, 2]) > 0.0), res.x_pred[:, 2]
 
 

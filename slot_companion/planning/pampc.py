@@ -109,9 +109,10 @@ class Pampc:
         object_vel_w_m_s: np.ndarray | None = None,
         path_vel_w_m_s: np.ndarray | None = None,
         sample_dt_s: float | None = None,
+        z_floor_m: float | None = None,
     ) -> PlanResult:
         return self.ocp.solve_at(
-            t_s, state, path_w_m=path_w_m, path_vel_w_m_s=path_vel_w_m_s, object_w_m=object_w_m,
+            t_s, state, z_floor_m, path_w_m=path_w_m, path_vel_w_m_s=path_vel_w_m_s, object_w_m=object_w_m,
             object_vel_w_m_s=np.zeros(3) if object_vel_w_m_s is None else object_vel_w_m_s,
             sample_dt_s=self.cfg.ot_mpc.dt_s if sample_dt_s is None else sample_dt_s,
         )  # fmt: skip

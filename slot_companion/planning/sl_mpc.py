@@ -293,22 +293,24 @@ class WholeBodyOcp:
             message=message,
         )
 
-    def solve_at(self, t_s: float, x0: np.ndarray, **reference) -> PlanResult:
+    def solve_at(self, t_s: float, x0: np.ndarray, z_floor_m: float | None = None, **reference) -> PlanResult:
         """Solve at the caller's time ``t_s`` (s) with the stage references built by
         :func:`build_reference` from ``reference``; the warm start is shifted by the time since the
-        previous usable solve."""
+        previous usable solve. ``z_floor_m``: the altitude floor in x_0's frame (default ``sl_mpc.z_floor_m``)."""
         try:
             ref = build_reference(self.N + 1, self.dt_s, **reference)
         except ValueError as exc:
             return self._failed(f"bad reference: {exc}", time.perf_counter())
         elapsed = None if self._t_prev_s is None else t_s - self._t_prev_s
-        res = self.solve(x0, ref, elapsed)
+        res = self.solve(x0, ref, elapsed, z_floor_m)
         self._t_prev_s = t_s if res.usable else None
         return res
 
-    def solve(self, x0: np.ndarray, ref: np.ndarray, elapsed_s: float | None = None) -> PlanResult:
+    def solve(self, x0: np.ndarray, ref: np.ndarray, elapsed_s: float | None = None,
+              z_floor_m: float | None = None) -> PlanResult:  # fmt: skip
         """One control cycle. ``x0`` (nx,) measured state; ``ref`` (N+1, REF_WIDTH) stage references;
-        ``elapsed_s`` time since the previous solve (None or beyond the horizon: cold start)."""
+        ``elapsed_s`` time since the previous solve (None or beyond the horizon: cold start); ``z_floor_m``
+        the altitude floor (m, world z of x_0's frame; None: ``sl_mpc.z_floor_m``)."""
         t0 = time.perf_counter()
         x0 = np.array(x0, dtype=float).ravel()
         ref = np.asarray(ref, dtype=float)
@@ -328,7 +330,8 @@ class WholeBodyOcp:
         U, warm = self._input_guess(elapsed_s)
         lbw, ubw = self._lbw, self._ubw
         lbg = self._lbg.copy()
-        lbg[self._floor_rows] = np.minimum(self.bounds.floor_rate_1_s * self.bounds.z_floor_m,
+        z_floor = self.bounds.z_floor_m if z_floor_m is None or not np.isfinite(z_floor_m) else float(z_floor_m)
+        lbg[self._floor_rows] = np.minimum(self.bounds.floor_rate_1_s * z_floor,
                                            self._floor_barrier(x0) + self._floor_recovery_m_s)  # fmt: skip
         w = np.clip(U.ravel(), lbw, ubw)
         p = np.concatenate([x0, ref.ravel()])
@@ -578,6 +581,7 @@ class SlMpc:
         views_w: np.ndarray,
         path_vel_w_m_s: np.ndarray | None = None,
         sample_dt_s: float | None = None,
+        z_floor_m: float | None = None,
     ) -> PlanResult:
         path = np.asarray(path_w_m, dtype=float)
         if path.ndim == 2 and path.shape[0] == self.N:
@@ -588,5 +592,5 @@ class SlMpc:
             views = np.vstack([views[:1], views])
         dt_in = self.cfg.ot_mpc.dt_s if sample_dt_s is None else sample_dt_s
         return self.ocp.solve_at(
-            t_s, state, path_w_m=path, path_vel_w_m_s=path_vel_w_m_s, views_w=views, sample_dt_s=dt_in
+            t_s, state, z_floor_m, path_w_m=path, path_vel_w_m_s=path_vel_w_m_s, views_w=views, sample_dt_s=dt_in
         )

@@ -269,6 +269,14 @@ class Pipeline:
 
         x_r = np.concatenate([nav.p_w_m, st.q_wb, nav.v_w_m_s, st.omega_b_rad_s, st.gimbal_angles_rad,
                               st.gimbal_rates_rad_s])  # fmt: skip
+        # the altitude floor holds on the autopilot's own height too (baro / IMU, which the minimum-altitude
+        # failsafe watches): raised in the plan's frame by how far the vision estimate is above it (in a 20 s VIO
+        # fly the estimate was 0.11-0.16 m above for 3 s, and the vehicle sank to 0.49 m, into the failsafe)
+        above = float(nav.p_w_m[2] - st.pos_w_m[2])
+        above = above if math.isfinite(above) and above > 0.0 else 0.0
+        z_floor = self.cfg.sl_mpc.z_floor_m + above
+        if above > 0.0:
+            status["nav"]["above_autopilot_m"] = above
         tracked = not self.filter.lost
         mode = "track" if tracked else ("lost" if self.filter.initialized else "search")
         if nav.source != self.cfg.runtime.state_source:
@@ -292,9 +300,10 @@ class Pipeline:
                 views = self._planned_views(t, R_w_c[:, 0], path, obj_rows, status)
             else:
                 views = _unit_rows(obj_rows - path)
-            res = self.low_level.solve(t, x_r, path, views, path_vel_w_m_s=path_vel)
+            res = self.low_level.solve(t, x_r, path, views, path_vel_w_m_s=path_vel, z_floor_m=z_floor)
         else:
-            res = self.low_level.solve(t, x_r, path, obj_rows, object_vel_w_m_s=obj_vel, path_vel_w_m_s=path_vel)
+            res = self.low_level.solve(t, x_r, path, obj_rows, object_vel_w_m_s=obj_vel, path_vel_w_m_s=path_vel,
+                                       z_floor_m=z_floor)  # fmt: skip
         sp = self.supervisor.from_plan(t, res, self.low_level_name, self.low_level.dt_s, yaw, st.gimbal_angles_rad)
         status["low_level_plan"] = _plan_status(res)
         status["setpoint_clipped"] = bool(res.extras.get("setpoint_clipped", False)) if res.usable else None
