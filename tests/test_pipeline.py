@@ -147,6 +147,24 @@ def test_the_altitude_floor_holds_on_the_autopilots_height_when_flying_on_vision
     pipe.reset()
 
 
+def test_views_beyond_the_view_plans_end_look_at_the_object(pipe):
+    """A view plan (N+1 views, SL-MPC's dt apart, requested at t0) shifted to t: its views while it lasts, the
+    object's direction at the stages beyond its end, never its last view held."""
+    pipe.reset()
+    N, dt = pipe.low_level.N, pipe.low_level.dt_s
+    path = np.tile([0.0, 0.0, 1.5], (N + 1, 1))
+    obj = np.tile([1.5, 0.0, 0.1], (N + 1, 1))
+    to_obj = (obj[0] - path[0]) / np.linalg.norm(obj[0] - path[0])
+    planned = np.tile([0.0, 1.0, 0.0], (N + 1, 1))  # looking +y, away from the object
+    pipe._views = (0.0, planned)
+    views = pipe._planned_views(0.4, np.array([1.0, 0.0, 0.0]), path, obj, {})
+    k = int(round(N - 0.4 / dt))  # the plan covers stages 0..k
+    assert np.allclose(views[: k + 1], [0.0, 1.0, 0.0]) and np.allclose(views[k + 1:], to_obj), views
+    views = pipe._planned_views(1.5, np.array([1.0, 0.0, 0.0]), path, obj, {})  # older than its horizon
+    assert np.allclose(views, to_obj)
+    pipe.reset()
+
+
 def _failed_like(res: PlanResult, nan: bool) -> PlanResult:
     if nan:  # "usable" but with a NaN setpoint: must not pass
         extras = dict(res.extras, q_wb_sp=np.full(4, np.nan))
