@@ -20,7 +20,7 @@ Bounds: |roll|, |pitch| <= max_tilt (exact polynomial form), body rates, gimbal 
 altitude floor as a barrier v_z >= -a (z - z_floor), a = ``floor_rate_1_s``: the sink rate allowed shrinks to 0
 at the floor, so the plan never needs a last-moment brake that the real vehicle, lagging, overshoots, and from
 below the floor it climbs. Where x_0 is beyond the barrier (sinking too fast, or under the floor), the bound
-starts at x_0's value and comes back at half the spare vertical acceleration, so that the QP stays feasible
+starts at x_0's value and comes back at half the spare vertical acceleration, within what the inputs can do
 (k >= 1; x_0 is the measured state), thrust in [thrust_min, max_thrust], |M| <= max_moment,
 |alpha_g| <= accel_max. Without the floor, chasing at 1.8 m/s 0.8 m up (the OT-MPC path's z_min), the plan
 took the thrust to near its minimum for 0.15 s, and the vehicle sank 0.35 m, into the failsafe.
@@ -384,7 +384,7 @@ class WholeBodyOcp:
         u0 = Us[0].copy()
         extras = self._setpoints(Xs, Us)
         if elastic >= 0.0:
-            extras["elastic_violation"] = elastic  # sum of the slacks (rad/s, rad, tilt margins, m) of the elastic step
+            extras["elastic_violation"] = elastic  # sum of the elastic step's slacks (rad/s, rad, tilt margins, m/s)
         if cost is not None:
             extras["cost"] = cost
         return PlanResult(
