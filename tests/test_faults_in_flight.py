@@ -565,20 +565,17 @@ def _check_auto_flight(cfg, result, f: FlightView, bursts, report: dict) -> None
     assert not [t for t in fused if q0 + 0.3 < t < q1], "a detection fused while the camera was stalled"
     last = fused[fused < q0]
     report["stall3_last_detection_before_s"] = round(float(q0 - last[-1]), 2)
-    # (checked when the object was tracked as the stall began, as for the 1 s stall: whether it was depends on the
-    # occlusion's search before; in a CI run the object, lost at the corrupt frames, was 2.5-4 m away on its ellipse
-    # from the held vehicle, whose sweep turned the long way round, and was found again only at 47 s)
-    if q0 - last[-1] < 0.5:
-        t_lost = next(t for r, t in zip(f.cycles, f.cycle_t)
-                      if t >= q0 and (r.get("status") or {}).get("mode") == "lost")  # fmt: skip
-        report["stall3_lost_after_last_detection_s"] = round(t_lost - float(last[-1]), 2)
-        assert t_lost - float(last[-1]) < cfg.object_estimator.lost_timeout_s + 0.5 and t_lost < q1
-        # (lost 2.1 s into the 3 s stall, so the hold is still braking when the frames come back: from 0.5 s after
-        # the loss to the stall's end it moved 0.296 m in one run; bounded at 0.5 m, braking included)
-        hold = f.positions(t_lost + 0.5, q1)
-        assert len(hold) >= 10, (t_lost, q1)
-        report["stall3_hold_drift_m"] = round(float(np.max(np.linalg.norm(hold - hold[0], axis=1))), 3)
-        assert report["stall3_hold_drift_m"] < 0.5
+    # (the object must have been found again after the occlusion: in a CI run with the old sweep, 0.4 rad/s from
+    # the estimate, it was lost at the corrupt frames and found again only at 47 s; the faster sweep is the fix)
+    t_lost = next(t for r, t in zip(f.cycles, f.cycle_t) if t >= q0 and (r.get("status") or {}).get("mode") == "lost")
+    report["stall3_lost_after_last_detection_s"] = round(t_lost - float(last[-1]), 2)
+    assert t_lost - float(last[-1]) < cfg.object_estimator.lost_timeout_s + 0.5 and t_lost < q1
+    # (lost 2.1 s into the 3 s stall, so the hold is still braking when the frames come back: from 0.5 s after
+    # the loss to the stall's end it moved 0.296 m in one run; bounded at 0.5 m, braking included)
+    hold = f.positions(t_lost + 0.5, q1)
+    assert len(hold) >= 10, (t_lost, q1)
+    report["stall3_hold_drift_m"] = round(float(np.max(np.linalg.norm(hold - hold[0], axis=1))), 3)
+    assert report["stall3_hold_drift_m"] < 0.5
     resumed["camera_stall_3s"] = f.resumed(q1)
     # resumption after the camera and occlusion faults, where the object was in view to resume on
     report["resumed_s"] = {k: (None if v is None else [round(x, 2) for x in v]) for k, v in resumed.items()}
