@@ -415,11 +415,10 @@ class FlightView:
                            if ((r.get("status") or {}).get("frame") or {}).get("fused")])  # fmt: skip
 
     def fused_frame_times(self) -> np.ndarray:
-        """Sim s at which the frames of the fused detections were taken (a cycle's time less its newest frame's
-        age): what a camera fault must keep out, whatever the perception's lag behind its camera."""
-        return np.asarray([t - r["inputs"]["frame_age_s"] for r, t in zip(self.cycles, self.cycle_t)
-                           if ((r.get("status") or {}).get("frame") or {}).get("fused")
-                           and r["inputs"].get("frame_age_s") is not None])  # fmt: skip
+        """Sim s at which the frames of the fused detections were taken (their own stamps: SITL frames carry the
+        sim clock): what a camera fault must keep out, whatever the perception's lag behind its camera."""
+        return np.asarray([r["status"]["frame"]["t_camera_s"] for r in self.cycles
+                           if ((r.get("status") or {}).get("frame") or {}).get("fused")])  # fmt: skip
 
     def event_sim(self, name: str) -> list[float]:
         return [float(self.sim.of_daemon(e["t_s"])) for e in self.fl_events if e["event"] == name]
@@ -500,9 +499,8 @@ def _check_auto_flight(cfg, result, f: FlightView, bursts, report: dict) -> None
     # camera stall (1 s): counted; nothing perceived in it; the estimate rides it out (not lost), resumes after
     s0, s1 = fault_window(f.events, "camera_stall")
     fused = f.fused_times()
-    # (judged by the frames' times: a slow machine's perception fuses a frame taken before the stall 0.38 s after
-    # the stall began, a CI run of 2026-12-21; 0.05 s at each end for the clocks' mapping: a frame 3 ms before the
-    # stall's end, measured)
+    # (judged by the frames' own times: a slow machine's perception fused a frame taken before the stall 0.38 s
+    # after the stall began, a CI run of 2026-12-21; 0.05 s at each end for a frame at the fault's edge)
     taken = f.fused_frame_times()
     assert len(taken) == len(fused)
     assert c["frame_stalls"] >= 1

@@ -209,6 +209,23 @@ async def test_command_timeout_and_refusal_raise_link_error():
 
 
 @pytest.mark.asyncio
+async def test_a_command_whose_ack_is_lost_counts_as_done_once_telemetry_shows_its_effect():
+    async with linked() as (link, peer):
+        peer.on_command = lambda msg: None  # carried out, its ACK lost (a flooded link)
+        effect = {"seen": False}
+        with pytest.raises(LinkError, match="no COMMAND_ACK after 2 tries"):  # no effect seen: still an error
+            await link.command(mav.MAV_CMD_NAV_LAND, timeout_s=0.05, retries=1, done=lambda: effect["seen"])
+        assert link.stats.acks_inferred == 0 and len(peer.commands) == 2
+        effect["seen"] = True  # e.g. AUTO.LAND in the autopilot's HEARTBEAT
+        result = await link.command(mav.MAV_CMD_NAV_LAND, timeout_s=0.05, retries=3, done=lambda: effect["seen"])
+        assert result == mav.MAV_RESULT_ACCEPTED and link.stats.acks_inferred == 1
+        assert len(peer.commands) == 3  # sent once, not again once its effect was seen
+        peer.on_command = lambda msg: mav.MAV_RESULT_DENIED  # a refusal is a refusal, whatever telemetry shows
+        with pytest.raises(LinkError, match="refused"):
+            await link.command(mav.MAV_CMD_NAV_LAND, timeout_s=0.05, done=lambda: True)
+
+
+@pytest.mark.asyncio
 async def test_command_ack_from_another_sender_is_ignored():
     async with linked() as (link, peer):
         def spoof(msg):  # another system acknowledges; the autopilot stays silent

@@ -145,6 +145,7 @@ class LinkStats:
     stream_losses: int = 0  # serial / TCP streams lost (and reopened when possible)
     dropped_to_slow_consumers: int = 0
     tlog_records: int = 0
+    acks_inferred: int = 0  # commands taken as carried out without their ACK: the effect seen in telemetry
     by_type: Counter = field(default_factory=Counter)
 
     def as_dict(self) -> dict:
@@ -894,10 +895,15 @@ class MavlinkLink:
         retries: int = 3,
         in_progress_timeout_s: float = 3.0,
         accept: Iterable[int] = (mav.MAV_RESULT_ACCEPTED,),
+        done: Callable[[], bool] | None = None,
     ) -> int:
         """Send COMMAND_LONG (params 1-7, missing = NaN) to the target, resent up to ``retries`` times
         ``timeout_s`` apart, and wait for its COMMAND_ACK. Returns the result; raises ``LinkError`` when
-        the result is not in ``accept`` or no final ACK arrives."""
+        the result is not in ``accept`` or no final ACK arrives.
+
+        ``done``: the command's effect as telemetry shows it (e.g. the mode in HEARTBEAT). Where it holds once
+        an ACK is overdue, the command was carried out and its ACK lost (a flooded link): accepted, counted in
+        ``stats.acks_inferred``, and not sent again."""
         p = [float(v) for v in params] + [math.nan] * (7 - len(params))
         if len(p) != 7:
             raise LinkError(f"{command_name(command)}: {len(params)} params, at most 7")
@@ -915,13 +921,16 @@ class MavlinkLink:
                         try:
                             ack = await asyncio.wait_for(acks.get(), max(0.0, deadline - self.clock()))
                         except TimeoutError:
-                            break  # resend
+                            break  # resend, unless its effect is seen
                         if ack.result == mav.MAV_RESULT_IN_PROGRESS:
                             deadline = self.clock() + in_progress_timeout_s
                             continue
                         if ack.result in accept:
                             return int(ack.result)
                         raise LinkError(f"{command_name(command)} refused: {result_name(ack.result)}")
+                    if done is not None and done():
+                        self.stats.acks_inferred += 1
+                        return mav.MAV_RESULT_ACCEPTED
                 raise LinkError(f"{command_name(command)}: no COMMAND_ACK after {retries + 1} tries "
                                 f"{timeout_s:g} s apart")  # fmt: skip
             finally:

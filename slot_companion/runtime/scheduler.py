@@ -149,8 +149,8 @@ class ControlLoop:
             sub.close()
 
     def _on_perception(self, kind: str, payload) -> None:
-        """A message of the perception process, in the event loop: a snapshot (frame clock -> ours) or a
-        camera problem (counted)."""
+        """A message of the perception process, in the event loop: a snapshot (frame clock -> ours; the frame's
+        own stamp stays in its info as ``t_camera_s``) or a camera problem (counted)."""
         c = self.counters
         if kind == "stalled":
             c.frame_stalls += 1
@@ -170,7 +170,7 @@ class ControlLoop:
         if self.frame_clock == "autopilot":
             t = autopilot_time_to_local(self.link, snap.t_s, self.clock(), max_early_s=1.0)
             vo = None if snap.vo is None else dataclasses.replace(snap.vo, t_s=t)
-            snap = dataclasses.replace(snap, t_s=t, vo=vo, info={**snap.info, "t_s": t})
+            snap = dataclasses.replace(snap, t_s=t, vo=vo, info={**snap.info, "t_s": t, "t_camera_s": snap.t_s})
         c.perceive_ms.append(snap.process_s * 1e3)
         if len(self.snapshots) == self.snapshots.maxlen:
             c.frames_skipped += 1

@@ -326,7 +326,7 @@ class AutoSequencer(_Sequencer):
         d.set_phase("arming")
         d.check_stop()
         mark_armed(cfg.runtime.state_dir, ap.system_id, self._boot_wall_s())
-        await d.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, [1])
+        await d.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, [1], done=lambda: d.link.autopilot.armed)
         await d.wait_for(lambda: d.link.autopilot.armed, 3.0, "armed in HEARTBEAT")
         self.armed_by_us = True
         d.mark("armed")
@@ -338,7 +338,8 @@ class AutoSequencer(_Sequencer):
         self._expect({mode_armed, *OURS_AFTER_TAKEOFF})
         alt = cfg.runtime.flight_altitude_m
         self.ours.update(OURS_AFTER_TAKEOFF)
-        await d.link.command(mav.MAV_CMD_NAV_TAKEOFF, [math.nan] * 6 + [_d.takeoff_altitude_amsl_m(home_amsl, alt)])
+        await d.link.command(mav.MAV_CMD_NAV_TAKEOFF, [math.nan] * 6 + [_d.takeoff_altitude_amsl_m(home_amsl, alt)],
+                             done=lambda: d.link.autopilot.mode == "AUTO.TAKEOFF")  # fmt: skip
 
         def climbed() -> bool:
             self._expect({mode_armed, *OURS_AFTER_TAKEOFF})
@@ -361,7 +362,7 @@ class AutoSequencer(_Sequencer):
             return _d.MissionResult("refused", refusal)
         self._expect(OURS_AFTER_TAKEOFF)
         self.ours.add("OFFBOARD")
-        await d.link.set_mode_px4("OFFBOARD")
+        await d.link.set_mode_px4("OFFBOARD", done=lambda: d.link.autopilot.mode == "OFFBOARD")
         await d.wait_for(lambda: d.link.autopilot.mode == "OFFBOARD", ms.offboard_confirm_s, "OFFBOARD in HEARTBEAT")
         await d.control.reset()
         await self.take_gimbal()
@@ -419,7 +420,7 @@ class AutoSequencer(_Sequencer):
             try:
                 self._expect({"OFFBOARD"})
                 self.ours.add("AUTO.LOITER")
-                await d.link.set_mode_px4("AUTO", "LOITER")
+                await d.link.set_mode_px4("AUTO", "LOITER", done=lambda: d.link.autopilot.mode == "AUTO.LOITER")
                 await d.wait_for(lambda: d.link.autopilot.mode == "AUTO.LOITER", 3.0, "AUTO.LOITER in HEARTBEAT")
                 d.mark("hold")
                 await d.sleep(_d.FAILSAFE_HOLD_S)
@@ -442,7 +443,7 @@ class AutoSequencer(_Sequencer):
         self._expect(expected)
         d.set_phase("landing")
         self.ours.add("AUTO.LAND")
-        await d.link.command(mav.MAV_CMD_NAV_LAND)
+        await d.link.command(mav.MAV_CMD_NAV_LAND, done=lambda: d.link.autopilot.mode == "AUTO.LAND")
         await d.wait_for(lambda: d.link.autopilot.mode == "AUTO.LAND", 3.0, "AUTO.LAND in HEARTBEAT",
                          stoppable=False)  # fmt: skip
         d.stop_streaming()
@@ -457,7 +458,7 @@ class AutoSequencer(_Sequencer):
             with contextlib.suppress(LinkError, _d.DaemonError):  # PX4 may have auto-disarmed meanwhile
                 await d.wait_for(lambda: not d.link.autopilot.armed, 3.0, "auto-disarm", stoppable=False)
             if d.link.autopilot.armed:
-                await d.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, [0])
+                await d.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, [0], done=lambda: not d.link.autopilot.armed)
                 await d.wait_for(lambda: not d.link.autopilot.armed, 3.0, "disarmed in HEARTBEAT",
                                  stoppable=False)  # fmt: skip
         d.mark("disarmed")
@@ -475,7 +476,7 @@ class AutoSequencer(_Sequencer):
             return
         try:
             if d.telemetry.on_ground and ap.mode != "AUTO.TAKEOFF":
-                await d.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, [0])
+                await d.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, [0], done=lambda: not d.link.autopilot.armed)
                 d.mark("disarmed")
             elif ap.mode == "AUTO.LAND":
                 await d.wait_for(lambda: not d.link.autopilot.armed, d.mission.land_timeout_s, "touchdown",
