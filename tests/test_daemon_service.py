@@ -86,7 +86,7 @@ async def _session(tmp_path, pipeline, duration_s, *, during=None, params=None, 
 async def test_the_thrust_map_learns_a_hover_thrust_10_percent_off_its_seed(tmp_path):
     true_hover = 0.45  # the SITL airframe's (sitl/airframes/default.yaml)
     seed = round(true_hover * 1.1, 4)  # its MPC_THR_HOVER parameter says 10 % more (a stale airframe setting)
-    d, result, runner, s = await _session(tmp_path, lambda c: AltitudeHold(c, 1.6), 21.0,
+    d, result, runner, s = await _session(tmp_path, lambda c: AltitudeHold(c, 1.6), 11.0,
                                           params={"MPC_THR_HOVER": seed})  # fmt: skip
     assert result.status == "completed", result.reason
     assert d.hover.seed == pytest.approx(seed, abs=1e-4)
@@ -95,11 +95,11 @@ async def test_the_thrust_map_learns_a_hover_thrust_10_percent_off_its_seed(tmp_
     converged = s[(err < 0.02) & (s[:, 0] > t_off)]
     assert converged.size, "the estimate never came within 2 %"
     t_conv = converged[0, 0] - t_off
-    hover = s[(s[:, 0] > t_off + 10.0) & (s[:, 0] < t_off + 20.0)]
+    hover = s[(s[:, 0] > t_off + 5.0) & (s[:, 0] < t_off + 10.0)]  # (within 2 % 0.1 s after OFFBOARD, measured)
     alt_err = np.max(np.abs(hover[:, 1] - 1.6))
     print(f"hover thrust: seed {seed}, true {true_hover}, estimate {d.hover.h:.4f} after the flight; within 2 % "
-          f"{t_conv:.1f} s after OFFBOARD; altitude error over 10 s of hover {alt_err:.3f} m")
-    assert t_conv < 10.0 and np.all(err[s[:, 0] > t_off + 10.0] < 0.02)
+          f"{t_conv:.1f} s after OFFBOARD; altitude error over 5 s of hover {alt_err:.3f} m")
+    assert t_conv < 5.0 and np.all(err[s[:, 0] > t_off + 5.0] < 0.02)
     assert alt_err < 0.1
 
 
