@@ -63,8 +63,8 @@ def test_the_scheduler_sheds_the_view_planner_and_frames_while_overloaded_and_re
     from slot_companion.runtime.scheduler import ControlLoop
 
     cfg = load_config([])
-    rates, strides, marks = [], [], []
-    pipeline = SimpleNamespace(set_view_rate_hz=rates.append)
+    rates, strides, marks, every = [], [], [], []
+    pipeline = SimpleNamespace(set_view_rate_hz=rates.append, set_ot_mpc_every=every.append)
     counters = SimpleNamespace(overload_transitions=0)
     loop = ControlLoop(cfg, pipeline, None, None, None, counters, lambda: 0.0, 0.0,
                        mark=lambda name, **kw: marks.append((name, kw)))  # fmt: skip
@@ -73,6 +73,7 @@ def test_the_scheduler_sheds_the_view_planner_and_frames_while_overloaded_and_re
     loop._on_overload(OverloadChange(False, 0.05))
     o, hz = cfg.runtime.overload, cfg.runtime.view_planner_rate_hz
     assert rates == [hz / o.view_rate_divisor, hz] and strides == [o.frame_stride, 1]
+    assert every == [o.ot_mpc_divisor, 1] and o.ot_mpc_divisor > 1
     assert [n for n, _ in marks] == ["overload", "overload_cleared"] and marks[0][1]["late_fraction"] == 0.42
     assert counters.overload_transitions == 2
     loop.close()

@@ -239,6 +239,33 @@ def test_a_frame_with_the_object_starts_tracking_and_ot_mpc_failure_shifts_the_p
     assert out.status["counts"]["ot_failures"] == n + 2
 
 
+def test_shed_under_overload_ot_mpc_solves_every_nth_cycle_and_flies_its_path_shifted_between(pipe, monkeypatch):
+    pipe.reset()
+    pos, tilt = (-1.6, 0.0, 1.5), float(np.arctan2(1.4, 1.6))
+    pipe.step(CycleInputs(0.0, _state(0.0, pos, tilt=tilt), _frame_of_object(0.0, pos, tilt)))
+    solves = []
+    real = pipe.ot_mpc.solve
+    monkeypatch.setattr(pipe.ot_mpc, "solve", lambda *a, **kw: solves.append(a[2]) or real(*a, **kw))
+    pipe.set_ot_mpc_every(3)
+    try:
+        statuses = []
+        for k in range(1, 8):
+            out = pipe.step(CycleInputs(k * DT, _state(k * DT, pos, tilt=tilt), None))
+            statuses.append(out.status["ot_mpc"]["status"])
+            _check_bounds(out.setpoint)
+            assert out.setpoint.source == "sl_mpc"
+        assert statuses == ["shed", "shed", "ok", "shed", "shed", "ok", "shed"], statuses
+        assert solves == pytest.approx([3 * DT, 6 * DT])
+        assert out.status["ot_mpc"]["age_s"] == pytest.approx(DT)  # the last path, shifted by its age
+        # a path older than one OT-MPC stage is never flown shifted: a late cycle solves
+        t_late = 7 * DT + CFG.ot_mpc.dt_s
+        assert pipe.step(CycleInputs(t_late, _state(t_late, pos, tilt=tilt), None)).status["ot_mpc"]["status"] == "ok"
+    finally:
+        pipe.set_ot_mpc_every(1)
+    out = pipe.step(CycleInputs(t_late + DT, _state(t_late + DT, pos, tilt=tilt), None))
+    assert out.status["ot_mpc"]["status"] == "ok"  # every cycle again
+
+
 def test_frame_without_depth_and_corrupt_values_are_handled(pipe):
     pipe.reset()
     f = _frame_of_object(0.0, (-1.6, 0.0, 1.5), 0.7)

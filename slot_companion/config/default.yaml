@@ -215,6 +215,9 @@ runtime:
     leave_late_fraction: 0.3      # at most this many late in a window leaves it [chosen: hysteresis, below that]
     leave_windows: 2              # ... in every window over this many windows' worth of ticks [chosen: one quiet window under load flickered in a CI run]
     view_rate_divisor: 4          # overloaded: view planner at view_planner_rate_hz / this [chosen: hand-set]
+    ot_mpc_divisor: 2             # overloaded: OT-MPC on every this-th control cycle, its path shifted in between
+                                  # (SL-MPC keeps every cycle) [chosen: OT-MPC is half the cycle; its 0.1 s stages
+                                  # change little in 20 ms]
     frame_stride: 2               # overloaded: perceive every this-th camera frame [chosen: hand-set]
 
 mavlink:

@@ -291,6 +291,7 @@ class OverloadConfig(_Section):
     leave_late_fraction: Annotated[float, Field(ge=0.0, lt=1.0)]
     leave_windows: PosInt
     view_rate_divisor: PosInt
+    ot_mpc_divisor: PosInt
     frame_stride: PosInt
 
     @model_validator(mode="after")

@@ -163,6 +163,7 @@ class Pipeline:
         self.d_mid_m = 0.5 * (oc.d_min_m + oc.d_max_m)
         self.half_hfov_rad = math.atan2(0.5 * config.camera.width_px, config.camera.fx_px)
         self.plan_period_s = 1.0 / config.runtime.view_planner_rate_hz
+        self.ot_mpc_every = 1  # OT-MPC on every this-th cycle (the overload policy sheds it)
         self.reset()
 
     @property
@@ -194,6 +195,7 @@ class Pipeline:
         self._features_w_m = np.zeros((0, 3))
         self._path: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, path (N+1,3), vel (N+1,3))
         self._ot_failures = 0
+        self._ot_shed = 0  # cycles since the last OT-MPC solve that flew its path shifted (overload)
         self._views: tuple[float, np.ndarray] | None = None  # (t_plan, views (N+1, 3) for k = 0..N)
         self._view_request: tuple | None = None  # (t, view0, path, obj, features) for plan_views
         self._view_asked_t: float | None = None
@@ -375,6 +377,13 @@ class Pipeline:
         """OT-MPC on the predicted object path: path p_b,k* (N+1, 3) and its velocity, at OT-MPC's dt."""
         ot = self.ot_mpc
         N, dt = ot.n, ot.dt_s
+        if (self._path is not None and self._ot_failures == 0 and self._ot_shed < self.ot_mpc_every - 1
+                and t - self._path[0] < dt):  # fmt: skip
+            self._ot_shed += 1
+            t0, p0, v0 = self._path  # shed (overload): the last path, shifted to now
+            status["ot_mpc"] = {"status": "shed", "age_s": _f(t - t0)}
+            return resample_rows(p0, t0, dt, t, N + 1, dt), resample_rows(v0, t0, dt, t, N + 1, dt)
+        self._ot_shed = 0
         p_t_pred = self.predictor.horizon(N, dt)
         x0 = np.concatenate([nav.p_w_m, nav.v_w_m_s, vech(self.filter.info_matrix)])
         res = ot.solve(x0, p_t_pred, t)
@@ -427,6 +436,12 @@ class Pipeline:
         """Ask for view plans at ``rate_hz`` from now on (the overload policy slows it; the views in between
         are the last plan, shifted)."""
         self.plan_period_s = 1.0 / rate_hz
+
+    def set_ot_mpc_every(self, n: int) -> None:
+        """Solve OT-MPC on every ``n``-th cycle from now on (1: every cycle; the overload policy sheds it); the
+        cycles in between fly its last good path shifted to their time, while that is younger than one of its
+        stages (0.1 s)."""
+        self.ot_mpc_every = max(1, int(n))
 
     @property
     def view_request_pending(self) -> bool:

@@ -239,14 +239,17 @@ class ControlLoop:
         """Shed (or restore) the work :mod:`.overload` names, and say so."""
         o, c = self.cfg.runtime.overload, self.counters
         c.overload_transitions += 1
-        divisor, stride = (o.view_rate_divisor, o.frame_stride) if change.overloaded else (1, 1)
+        divisor, ot_div, stride = (o.view_rate_divisor, o.ot_mpc_divisor, o.frame_stride) if change.overloaded \
+            else (1, 1, 1)  # fmt: skip
         if hasattr(self.pipeline, "set_view_rate_hz"):
             self.pipeline.set_view_rate_hz(self.cfg.runtime.view_planner_rate_hz / divisor)
+        if hasattr(self.pipeline, "set_ot_mpc_every"):
+            self.pipeline.set_ot_mpc_every(ot_div)
         if self.perception_worker is not None:
             self.perception_worker.set_frame_stride(stride)
         name = "overload" if change.overloaded else "overload_cleared"
         self.mark(name, late_fraction=round(change.late_fraction, 3), view_planner_rate_hz=round(
-            self.cfg.runtime.view_planner_rate_hz / divisor, 3), frame_stride=stride)  # fmt: skip
+            self.cfg.runtime.view_planner_rate_hz / divisor, 3), ot_mpc_every=ot_div, frame_stride=stride)  # fmt: skip
         if change.overloaded:
             log.warning("overloaded: %.0f %% of the control ticks late in %.1f s; view planner and perception slowed",
                         100.0 * change.late_fraction, o.window_s)  # fmt: skip
