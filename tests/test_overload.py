@@ -56,7 +56,7 @@ def test_the_limits_are_validated():
         load_config([], ["runtime.overload.frame_stride=0"])
 
 
-def test_the_scheduler_sheds_the_view_planner_and_frames_while_overloaded_and_restores_them():
+def test_the_scheduler_sheds_the_view_planner_ot_mpc_and_frames_while_overloaded_and_restores_them():
     from types import SimpleNamespace
 
     from slot_companion.runtime.overload import OverloadChange
@@ -76,4 +76,12 @@ def test_the_scheduler_sheds_the_view_planner_and_frames_while_overloaded_and_re
     assert every == [o.ot_mpc_divisor, 1] and o.ot_mpc_divisor > 1
     assert [n for n, _ in marks] == ["overload", "overload_cleared"] and marks[0][1]["late_fraction"] == 0.42
     assert counters.overload_transitions == 2
+    loop.close()
+    # flown on vision, perception is the navigation: never shed
+    vision = load_config([], ["runtime.state_source=vision", "runtime.vision_estimator=vio"])
+    strides.clear()
+    loop = ControlLoop(vision, pipeline, None, None, None, counters, lambda: 0.0, 0.0)
+    loop.perception_worker = SimpleNamespace(set_frame_stride=strides.append)
+    loop._on_overload(OverloadChange(True, 0.6))
+    assert strides == [1] and vision.runtime.overload.frame_stride > 1
     loop.close()

@@ -218,7 +218,8 @@ runtime:
     ot_mpc_divisor: 2             # overloaded: OT-MPC on every this-th control cycle, its path shifted in between
                                   # (SL-MPC keeps every cycle) [chosen: OT-MPC is half the cycle; its 0.1 s stages
                                   # change little in 20 ms]
-    frame_stride: 2               # overloaded: perceive every this-th camera frame [chosen: hand-set]
+    frame_stride: 2               # overloaded: perceive every this-th camera frame; never while flying on vision
+                                  # (state_source: vision: perception is the navigation) [chosen: hand-set]
 
 mavlink:
   url: "udpin:0.0.0.0:14540"      # pymavlink connection string; PX4 SITL's offboard port [chosen: interface]

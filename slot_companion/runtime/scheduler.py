@@ -24,7 +24,8 @@
   worker run under SCHED_FIFO where the OS permits it (a refusal is logged, ``control_priority_refused``).
 - Overload (:mod:`.overload`): each tick that finds the worker busy or wakes more than half a period late
   is late; too many late ticks in a window and the loop sheds work in a defined way (the view planner at
-  1 / ``runtime.overload.view_rate_divisor`` of its rate, perception on every ``frame_stride``-th frame)
+  1 / ``runtime.overload.view_rate_divisor`` of its rate, OT-MPC on every ``ot_mpc_divisor``-th cycle,
+  perception on every ``frame_stride``-th frame unless the vehicle flies on vision)
   until the window is quiet again. Both transitions are flight-log events (``overload``,
   ``overload_cleared``) and counted; the control cycle and the setpoint stream keep their rate.
 """
@@ -92,7 +93,7 @@ class ControlLoop:
             worker = PerceptionProcess(self.cfg, self.camera_url)
             worker.start()
             if self.overload.overloaded:
-                worker.set_frame_stride(self.cfg.runtime.overload.frame_stride)
+                worker.set_frame_stride(self._overload_frame_stride())
             gone = asyncio.Event()
 
             def readable(worker=worker, gone=gone) -> None:
@@ -239,8 +240,8 @@ class ControlLoop:
         """Shed (or restore) the work :mod:`.overload` names, and say so."""
         o, c = self.cfg.runtime.overload, self.counters
         c.overload_transitions += 1
-        divisor, ot_div, stride = (o.view_rate_divisor, o.ot_mpc_divisor, o.frame_stride) if change.overloaded \
-            else (1, 1, 1)  # fmt: skip
+        divisor, ot_div, stride = (o.view_rate_divisor, o.ot_mpc_divisor, self._overload_frame_stride()) \
+            if change.overloaded else (1, 1, 1)  # fmt: skip
         if hasattr(self.pipeline, "set_view_rate_hz"):
             self.pipeline.set_view_rate_hz(self.cfg.runtime.view_planner_rate_hz / divisor)
         if hasattr(self.pipeline, "set_ot_mpc_every"):
@@ -253,6 +254,12 @@ class ControlLoop:
         if change.overloaded:
             log.warning("overloaded: %.0f %% of the control ticks late in %.1f s; view planner and perception slowed",
                         100.0 * change.late_fraction, o.window_s)  # fmt: skip
+
+    def _overload_frame_stride(self) -> int:
+        """Frames perceived under overload: every ``frame_stride``-th, unless the vehicle flies on vision
+        (``runtime.state_source: vision``): then perception is its navigation and keeps every frame (a 10 s
+        VIO flight on a 2-3x slower machine, perceiving every 2nd frame, ended in the failsafe, nav invalid)."""
+        return 1 if self.cfg.runtime.state_source == "vision" else self.cfg.runtime.overload.frame_stride
 
     def hung_s(self) -> float:
         """s the cycle in the worker has been running (0 when none runs)."""
