@@ -156,40 +156,13 @@ def test_views_beyond_the_view_plans_end_look_at_the_object(pipe):
     obj = np.tile([1.5, 0.0, 0.1], (N + 1, 1))
     to_obj = (obj[0] - path[0]) / np.linalg.norm(obj[0] - path[0])
     planned = np.tile([0.0, 1.0, 0.0], (N + 1, 1))  # looking +y, away from the object
-    pipe._views = (0.0, planned, path, obj)
+    pipe._views = (0.0, planned)
     views = pipe._planned_views(0.4, np.array([1.0, 0.0, 0.0]), path, obj, {})
     k = int(round(N - 0.4 / dt))  # the plan covers stages 0..k
     assert np.allclose(views[: k + 1], [0.0, 1.0, 0.0]) and np.allclose(views[k + 1:], to_obj), views
     views = pipe._planned_views(1.5, np.array([1.0, 0.0, 0.0]), path, obj, {})  # older than its horizon
     assert np.allclose(views, to_obj)
     pipe.reset()
-
-
-def test_a_view_plan_for_an_older_path_keeps_its_angle_to_the_object_from_the_path_of_now(pipe):
-    """OT-MPC re-plans every cycle, the view planner a few times a second: a planned view is carried over to the
-    path of now by its angle to the object's bearing, not as a world direction from where the path used to be."""
-    pipe.reset()
-    N = pipe.low_level.N
-    obj = np.tile([0.0, 0.0, 0.1], (N + 1, 1))
-    path0 = np.tile([-1.0, 0.0, 1.2], (N + 1, 1))  # planned from west of the object ...
-    path = np.tile([0.0, -1.0, 1.2], (N + 1, 1))  # ... the vehicle is south of it now (an orbit, 90 deg on)
-    b0, b = _unit(obj[0] - path0[0]), _unit(obj[0] - path[0])
-    up = np.array([0.0, 0.0, 1.0])
-    off = _unit(b0 + 0.2 * _unit(np.cross(up, b0)))  # a view ~11 deg left of the object, as planned
-    pipe._views = (0.0, np.vstack([b0, np.tile(off, (N, 1))]), path0, obj)
-    views = pipe._planned_views(0.0, b, path, obj, {})
-    assert np.allclose(views[0], b, atol=1e-9)  # the planned view of the object: the object from here
-    ang = np.degrees(np.arccos(np.clip(views[1:] @ b, -1.0, 1.0)))
-    assert np.allclose(ang, np.degrees(np.arccos(off @ b0)), atol=1e-6), ang  # the same angle to the object
-    left = np.cross(b, views[1:]) @ up  # on the same side of it
-    assert np.all(left > 0.0) and np.all(np.cross(b0, off) @ up > 0.0)
-    # the world direction as planned would have missed it by 48 deg (the camera's half field of view is ~35 deg)
-    assert np.degrees(np.arccos(off @ b)) > 45.0
-    pipe.reset()
-
-
-def _unit(v):
-    return np.asarray(v, float) / np.linalg.norm(v)
 
 
 def _failed_like(res: PlanResult, nan: bool) -> PlanResult:

@@ -134,18 +134,6 @@ def _lst(a) -> list | None:
     return [(_f(v)) for v in np.asarray(a, float).reshape(-1)]
 
 
-def _reaimed(views: np.ndarray, b_old: np.ndarray, b_new: np.ndarray) -> np.ndarray:
-    """Each unit view row turned by the smallest rotation that takes the unit bearing ``b_old`` (row-wise) onto
-    ``b_new``: the view keeps its angle to the object's bearing (where the object sits in the image)."""
-    axis = np.cross(b_old, b_new)
-    s, c = np.linalg.norm(axis, axis=1, keepdims=True), np.sum(b_old * b_new, axis=1, keepdims=True)
-    k = axis / np.maximum(s, 1e-12)
-    # Rodrigues: v cos + (k x v) sin + k (k.v)(1 - cos); for opposite bearings (s ~ 0, c < 0) leave the view
-    out = views * c + np.cross(k, views) * s + k * np.sum(k * views, axis=1, keepdims=True) * (1.0 - c)
-    out = np.where(s > 1e-9, out, views)
-    return _unit_rows(out)
-
-
 def _unit_rows(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-9)
 
@@ -208,8 +196,7 @@ class Pipeline:
         self._path: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, path (N+1,3), vel (N+1,3))
         self._ot_failures = 0
         self._ot_shed = 0  # cycles since the last OT-MPC solve that flew its path shifted (overload)
-        # (t_plan, views (N+1, 3) for k = 0..N, and the path and object prediction (N+1, 3) they were planned for)
-        self._views: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._views: tuple[float, np.ndarray] | None = None  # (t_plan, views (N+1, 3) for k = 0..N)
         self._view_request: tuple | None = None  # (t, view0, path, obj, features) for plan_views
         self._view_asked_t: float | None = None
         self._view_done = False  # a plan finished since the last step (reported as view_planned)
@@ -421,9 +408,8 @@ class Pipeline:
 
     def _planned_views(self, t: float, view0: np.ndarray, path: np.ndarray, obj: np.ndarray, status: dict):
         """View sequence c_k* (N+1, 3) for k = 0..N at SL-MPC's dt (``path``, ``obj`` at that dt too): the
-        newest plan of :meth:`plan_views`, shifted by the time since it was requested and re-aimed from the path
-        of now (each view keeps its angle to the object's bearing as planned); looking at the object until the
-        first plan and at stages beyond the plan's end. Requests a new plan every
+        newest plan of :meth:`plan_views`, shifted by the time since it was requested; looking at the object
+        until the first plan and at stages beyond the plan's end. Requests a new plan every
         1 / ``runtime.view_planner_rate_hz``.
 
         (Beyond its end a plan's last view was held: with the view planner's slot deferred for ~1 s on a busy
@@ -439,13 +425,8 @@ class Pipeline:
         status["view_planner"] = dict(self._view_info)
         if self._views is None:
             return _unit_rows(obj - path)
-        t0, views, path0, obj0 = self._views
+        t0, views = self._views
         out = _unit_rows(resample_rows(views, t0, dt, t, N + 1, dt))
-        # re-aimed at the object from the path of now: the plan was made for the path and the object's prediction
-        # of its request, and OT-MPC has re-planned since (a world direction from an older path point missed the
-        # object by 60 deg while the vehicle passed 1 m from it, with plans 0.45 s apart on a slow machine)
-        b_old = _unit_rows(resample_rows(obj0, t0, dt, t, N + 1, dt) - resample_rows(path0, t0, dt, t, N + 1, dt))
-        out = _reaimed(out, b_old, _unit_rows(obj - path))
         beyond = t + np.arange(N + 1) * dt > t0 + (views.shape[0] - 1) * dt + 1e-9
         if np.any(beyond):
             out[beyond] = _unit_rows(obj - path)[beyond]
@@ -475,7 +456,7 @@ class Pipeline:
         t, view0, path, obj, feats = req
         try:
             seq = self.view_planner.plan(view0, path[1:], feats, obj[1:])
-            self._views = (t, np.vstack([view0 / np.linalg.norm(view0), seq.views_w]), path, obj)
+            self._views = (t, np.vstack([view0 / np.linalg.norm(view0), seq.views_w]))
             self._counts["view_plans"] += 1
             self._counts["view_infeasible"] += not seq.feasible
             self._view_info = {"feasible": bool(seq.feasible), "samples": int(seq.samples),
@@ -483,7 +464,7 @@ class Pipeline:
                                "elapsed_ms": _f(seq.elapsed_s * 1e3)}  # fmt: skip
         except ValueError as exc:  # degenerate input: look at the object
             self._view_info = {"error": str(exc)}
-            self._views = (t, _unit_rows(obj - path), path, obj)
+            self._views = (t, _unit_rows(obj - path))
         self._view_done = True
         return True
 
