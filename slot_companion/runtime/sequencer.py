@@ -443,7 +443,10 @@ class AutoSequencer(_Sequencer):
         self._expect(expected)
         d.set_phase("landing")
         self.ours.add("AUTO.LAND")
-        await d.link.command(mav.MAV_CMD_NAV_LAND, done=lambda: d.link.autopilot.mode == "AUTO.LAND")
+        # (resent for up to LAND_RETRIES + 1 ACK timeouts: a landing is not given up after 2 s of a flooded link; the
+        # autopilot's own failsafes act if it never gets through)
+        await d.link.command(mav.MAV_CMD_NAV_LAND, retries=LAND_RETRIES,
+                             done=lambda: d.link.autopilot.mode == "AUTO.LAND")  # fmt: skip
         await d.wait_for(lambda: d.link.autopilot.mode == "AUTO.LAND", 3.0, "AUTO.LAND in HEARTBEAT",
                          stoppable=False)  # fmt: skip
         d.stop_streaming()
@@ -489,6 +492,11 @@ class AutoSequencer(_Sequencer):
         except (LinkError, _d.DaemonError, _Preempted) as exc:
             d.mark("safe_end_failed", message=str(exc))
             log.error("could not land / disarm: %s", exc)
+
+
+#: times LAND is resent (0.5 s apart) before the landing counts as failed: 5 s in all (under the fuzz flight's
+#: 10 000 packets/s on a 2-3x slower machine, 4 tries in 2 s all went unanswered and the mission ended in error)
+LAND_RETRIES = 9
 
 
 class _Preempted(Exception):
