@@ -379,10 +379,9 @@ class Pipeline:
         N, dt = ot.n, ot.dt_s
         if (self._path is not None and self._ot_failures == 0 and self._ot_shed < self.ot_mpc_every - 1
                 and t - self._path[0] < dt):  # fmt: skip
-            self._ot_shed += 1
-            t0, p0, v0 = self._path  # shed (overload): the last path, shifted to now
-            status["ot_mpc"] = {"status": "shed", "age_s": _f(t - t0)}
-            return resample_rows(p0, t0, dt, t, N + 1, dt), resample_rows(v0, t0, dt, t, N + 1, dt)
+            self._ot_shed += 1  # shed (overload): the last path, shifted to now
+            status["ot_mpc"] = {"status": "shed", "age_s": _f(t - self._path[0])}
+            return self._path_shifted_to(t)
         self._ot_shed = 0
         p_t_pred = self.predictor.horizon(N, dt)
         x0 = np.concatenate([nav.p_w_m, nav.v_w_m_s, vech(self.filter.info_matrix)])
@@ -398,13 +397,18 @@ class Pipeline:
             self._ot_failures += 1
             max_fail = self.cfg.failsafe.max_consecutive_solver_failures
             if self._path is not None and self._ot_failures <= max_fail and t - self._path[0] < N * dt:
-                t0, p0, v0 = self._path
-                path, vel = resample_rows(p0, t0, dt, t, N + 1, dt), resample_rows(v0, t0, dt, t, N + 1, dt)
+                path, vel = self._path_shifted_to(t)
                 status["ot_mpc"]["fallback"] = "shifted"
             else:
                 path, vel = np.tile(nav.p_w_m, (N + 1, 1)), np.zeros((N + 1, 3))
                 status["ot_mpc"]["fallback"] = "hold"
         return path, vel
+
+    def _path_shifted_to(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """OT-MPC's last good path and its velocity (N+1, 3), resampled at its dt from ``t`` on."""
+        t0, p0, v0 = self._path
+        N, dt = self.ot_mpc.n, self.ot_mpc.dt_s
+        return resample_rows(p0, t0, dt, t, N + 1, dt), resample_rows(v0, t0, dt, t, N + 1, dt)
 
     def _planned_views(self, t: float, view0: np.ndarray, path: np.ndarray, obj: np.ndarray, status: dict):
         """View sequence c_k* (N+1, 3) for k = 0..N at SL-MPC's dt (``path``, ``obj`` at that dt too): the
