@@ -500,11 +500,12 @@ def _check_auto_flight(cfg, result, f: FlightView, bursts, report: dict) -> None
     s0, s1 = fault_window(f.events, "camera_stall")
     fused = f.fused_times()
     # (judged by the frames' own times: a slow machine's perception fused a frame taken before the stall 0.38 s
-    # after the stall began, a CI run of 2026-12-21; 0.05 s at each end for a frame at the fault's edge)
+    # after the stall began, a CI run of 2026-12-21; 0.05 s after the fault's start, 0.01 s before its end: a frame
+    # stamped 3 ms before a stall's end was measured)
     taken = f.fused_frame_times()
     assert len(taken) == len(fused)
     assert c["frame_stalls"] >= 1
-    assert not [t for t in taken if s0 + 0.05 < t < s1 - 0.05], "a detection fused from a frame of the camera's stall"
+    assert not [t for t in taken if s0 + 0.05 < t < s1 - 0.01], "a detection fused from a frame of the camera's stall"
     before = fused[fused < s0]
     report["stall_last_detection_before_s"] = round(float(s0 - before[-1]), 2)
     if s1 - before[-1] < cfg.object_estimator.lost_timeout_s - 0.2:  # (tracked when the stall began)
@@ -514,11 +515,11 @@ def _check_auto_flight(cfg, result, f: FlightView, bursts, report: dict) -> None
     # give no detection); resumes after
     k0, k1 = fault_window(f.events, "camera_corrupt")
     assert c["frame_errors"] >= 10  # measured 29-34 of 45 frames
-    assert not [t for t in taken if k0 + 0.05 < t < k1 - 0.05], "a corrupted frame was fused as a detection"
+    assert not [t for t in taken if k0 + 0.05 < t < k1 - 0.01], "a corrupted frame was fused as a detection"
     resumed["camera_corrupt"] = f.resumed(k1)
     # occlusion (4 s > 2 s): lost after lost_timeout_s; the vehicle holds (braked, then still); found again after
     o0, o1 = fault_window(f.events, "object_occluded")
-    assert not [t for t in taken if o0 + 0.05 < t < o1 - 0.05], "a detection fused from a frame with the object hidden"
+    assert not [t for t in taken if o0 + 0.05 < t < o1 - 0.01], "a detection fused from a frame with the object hidden"
     modes = f.modes_in(o0, o1)
     assert "lost" in modes, set(modes)
     t_lost = next(t for r, t in zip(f.cycles, f.cycle_t) if t >= o0 and (r.get("status") or {}).get("mode") == "lost")
@@ -572,7 +573,7 @@ def _check_auto_flight(cfg, result, f: FlightView, bursts, report: dict) -> None
     # from the last detection; the vehicle holds (braked, then still); tracks again once frames come back
     q0, q1 = fault_window(f.events, "camera_stall", 1)
     assert c["frame_stalls"] >= 2
-    assert not [t for t in taken if q0 + 0.05 < t < q1 - 0.05], "a detection fused from a frame of the camera's stall"
+    assert not [t for t in taken if q0 + 0.05 < t < q1 - 0.01], "a detection fused from a frame of the camera's stall"
     last = fused[fused < q0]
     report["stall3_last_detection_before_s"] = round(float(q0 - last[-1]), 2)
     # (the object must have been found again after the occlusion: in a CI run with the old sweep, 0.4 rad/s from
@@ -942,14 +943,8 @@ async def test_a_busy_process_per_core_sheds_perception_and_views_and_the_stream
         # given up after the load (measured 1.27-1.34 s after it on a quiet machine with leave_windows 2, 0.7-0.9 s
         # with 1; 4.5 s, with 1, in a CI run whose machine was near the threshold without the load: it was
         # overloaded at 2.8-6.8 s and 7.8 s before the load too)
-        # (premise: a machine that is not overloaded without the load; one that was in its last 2 s before it, at
-        # 3.2 s of a flight on 2026-12-21 whose cycle took 3x its time of the week before, cannot show the clearing)
-        before_load = [overloaded_at(t) for t in np.arange(on - 2.0, on, 0.1)]
-        no_margin = (f"the machine was overloaded without the load (overload entered at {report['overload_s']} s, the "
-                     f"load at {on:.1f} s): its clearing after the load is not judged") if any(before_load) else None
-        if no_margin is None:
-            assert any(t > off for t in cleared), report
-            report["overload_given_up_after_load_s"] = round(min(t for t in cleared if t > off) - off, 2)
+        assert any(t > off for t in cleared), report
+        report["overload_given_up_after_load_s"] = round(min(t for t in cleared if t > off) - off, 2)
         # the stream: its rate under load, and no tracking setpoint on the wire longer than the re-send bound
         out = [(float(t), m) for t, d, m in f.recs if d == "out" and m.get_type() in (
             "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED")]  # fmt: skip
@@ -977,5 +972,3 @@ async def test_a_busy_process_per_core_sheds_perception_and_views_and_the_stream
         assert longest <= RESEND_PERIODS * period + 0.5 * period + 0.010, report
     finally:
         print("load flight:", json.dumps(report))
-    if no_margin is not None:
-        pytest.skip(no_margin)
