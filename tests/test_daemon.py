@@ -29,6 +29,8 @@ from slot_companion.runtime.flight_log import FlightLog, read_flight_log
 from slot_companion.runtime.mission import Mission
 from slot_companion.runtime.pipeline import CycleOutputs, Setpoint
 
+pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
+
 
 class FakePipeline:
     """Level hover at the current heading; optionally blocks, emits NaN setpoints, or raises when told."""

@@ -22,6 +22,8 @@ from slot_companion.runtime.flight_log import FlightLog
 from slot_companion.runtime.mission import Mission
 from slot_companion.runtime.pipeline import CycleOutputs, Setpoint
 
+pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
+
 
 class AltitudeHold:
     """Level attitude, collective thrust from a PD on altitude through the model's hover thrust (the config's)."""

@@ -52,6 +52,8 @@ from slot_companion.runtime.flight_log import read_flight_log
 from slot_companion.runtime.mission import Mission
 from slot_companion.runtime.telemetry import MAX_PREDICT_S
 
+pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
+
 AUTOPILOT = (1, 1)
 #: m: outside a landing the vehicle's centre (0.1 m up at rest) stays above this. (Not failsafe.min_altitude_m: after
 #: a link drop the autopilot flies the last attitude setpoint it got for COM_OF_LOSS_T; with 1 s that took the vehicle

@@ -11,6 +11,8 @@ import pytest
 from slot_companion.config import load_config
 from slot_companion.evaluation.sitl_mission import fly
 
+pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
+
 
 @pytest.mark.slow
 def test_daemon_flies_the_sitl_mission(tmp_path):

@@ -26,6 +26,8 @@ from test_faults_in_flight import FLIGHT_SET, check_setpoints, ground_truth, rea
 from slot_companion.config import load_config
 from slot_companion.runtime.mission import Mission
 
+pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
+
 N_PACKETS = 100_000
 
 FUZZER = r"""

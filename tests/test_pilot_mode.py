@@ -29,6 +29,8 @@ from pymavlink.dialects.v20 import common as mav
 from slot_companion.config import load_config
 from slot_companion.evaluation.sitl_mission import _in_image, free_port, start_sitl, stop_sitl
 
+pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
+
 FORBIDDEN = {mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_CMD_NAV_LAND, mav.MAV_CMD_DO_SET_MODE}
 
 

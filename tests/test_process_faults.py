@@ -48,6 +48,8 @@ from slot_companion.planning.sl_mpc import attitude_from_thrust_axis
 from slot_companion.runtime.flight_log import read_flight_log
 from slot_companion.runtime.pipeline import CycleOutputs, Setpoint
 
+pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
+
 HOLD_RADIUS_M = 0.3  # m, the brief's bound on the autopilot's hold after the companion is gone
 LOSS_MARGIN_S = 0.2  # s beyond COM_OF_LOSS_T for the autopilot to leave OFFBOARD
 

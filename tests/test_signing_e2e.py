@@ -23,6 +23,8 @@ from test_faults_in_flight import check_setpoints, ground_truth, mode_segments, 
 
 from slot_companion.config import load_config
 
+pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
+
 KEY_HEX = "5a17c0de00ff11ee22dd33cc44bb55aa6699788796a5b4c3d2e1f00f1e2d3c4b"
 OTHER_HEX = "0123456789abcdef" * 4
 SIGNING_EPOCH_S = 1420070400.0

@@ -25,6 +25,8 @@ from sitl.objects import Dash, GroundRobot, StaticMotion, with_dashes
 from sitl.runner import RunnerOptions, SitlRunner, start_in_thread
 from sitl.scenario import ScenarioError, load_scenario
 
+pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
+
 #: s (simulated) a message sent just before a window may be stamped late on arrival: the peer reads the runner's
 #: clock when it gets the datagram, 75 ms of wall clock later at speed 2 if the test thread is kept waiting
 ARRIVAL_MARGIN_S = 0.15

@@ -20,6 +20,8 @@ from slot_companion.cli import build_parser
 from slot_companion.evaluation.sitl_mission import free_port
 from slot_companion.runtime.service import EXIT_CODES, EXIT_ERROR, EXIT_OK, EXIT_PREEMPTED, EXIT_REFUSED
 
+pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
+
 UNIT = Path(__file__).resolve().parent.parent / "systemd" / "slot-companion.service"
 CLEAN_SIGNALS = {signal.SIGHUP, signal.SIGINT, signal.SIGTERM, signal.SIGPIPE}  # systemd.service(5)
 

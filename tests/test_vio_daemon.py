@@ -17,6 +17,8 @@ from slot_companion.config import load_config
 from slot_companion.evaluation.sitl_mission import fly
 from slot_companion.runtime.flight_log import read_flight_log
 
+pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
+
 
 @pytest.mark.slow
 def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tmp_path):

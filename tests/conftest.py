@@ -1,0 +1,45 @@
+"""Tests run in parallel (pytest-xdist, ``-n 2`` in pyproject), except those marked ``realtime``: each of those
+runs alone, with no other test beside it on the machine.
+
+A ``realtime`` test runs against the wall clock (the SITL as a subprocess, the daemon, MAVLink over sockets,
+fixed ports): a CPU-bound test on the other core would starve it and change what it measures. Every other test
+is clocked by its caller (lockstep, seeded) and gives the same result at any speed.
+
+The exclusion is a readers-writer lock on two files shared by the session's workers, held from a test's setup
+(its module's fixtures included) to its teardown: an ordinary test holds the ``run`` lock shared, a realtime
+test exclusively; a realtime test first takes the ``turn`` lock, which an ordinary test passes through before it
+starts, so that a waiting realtime test is not starved by a stream of short tests on the other worker.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import tempfile
+from pathlib import Path
+
+import pytest
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem):
+    run_id = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+    if run_id is None:  # one process: nothing runs beside a test
+        return (yield)
+    d = Path(tempfile.gettempdir()) / f"slot-companion-tests-{run_id}"
+    d.mkdir(exist_ok=True)
+    realtime = item.get_closest_marker("realtime") is not None
+    with open(d / "turn.lock", "a+") as turn, open(d / "run.lock", "a+") as run:
+        if realtime:
+            fcntl.flock(turn, fcntl.LOCK_EX)  # no ordinary test starts from now on ...
+            fcntl.flock(run, fcntl.LOCK_EX)  # ... and the one running has ended
+        else:
+            fcntl.flock(turn, fcntl.LOCK_SH)  # waits while a realtime test runs or waits to
+            fcntl.flock(run, fcntl.LOCK_SH)
+            fcntl.flock(turn, fcntl.LOCK_UN)
+        try:
+            return (yield)
+        finally:
+            fcntl.flock(run, fcntl.LOCK_UN)
+            if realtime:
+                fcntl.flock(turn, fcntl.LOCK_UN)
