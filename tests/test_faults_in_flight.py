@@ -854,11 +854,13 @@ def _check_pilot_flight(cfg, f: FlightView, seen: dict) -> None:
         assert report["telemetry_loss_sink_m"] < 0.3
         seg = next(s for s in off if s[0] <= l0 <= s[1])
         assert seg[1] >= t_stop - 0.1, report["modes"]  # the holds got through: still OFFBOARD at the stop
-        # the hold is the last pose the companion heard (frozen); the vehicle, moving then, brakes, overshoots and comes
-        # back to it (the autopilot's response: reported; 0.9 m from 1.6 m/s in one run, still coming back at l1)
+        # the failsafe's hold is the last pose the companion heard (frozen); the vehicle, moving then, brakes, overshoots
+        # and comes back to it (the autopilot's response: reported; 0.9 m from 1.6 m/s in one run, still coming back at
+        # l1). (From the failsafe on: before it, holds for a plan gone stale hold the pose of their time, which on a
+        # slow machine was 1.1 cm from the last one heard, a hold sent 0.08 s before the loss.)
         at_loss = f.positions(l0, l0 + 0.05)[0]
         holds = [m for t, d, m in f.recs if d == "out" and m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
-                 and l0 <= f.sim(t) <= t_stop]  # fmt: skip
+                 and t_fs <= f.sim(t) <= t_stop]  # fmt: skip
         targets = np.asarray([[m.y, m.x, -m.z] for m in holds])  # NED -> ENU
         assert len(holds) > 100 and np.ptp(targets, axis=0).max() < 1e-6  # one frozen pose
         report["telemetry_loss_hold_target_from_loss_pose_m"] = round(float(np.linalg.norm(targets[0] - at_loss)), 3)
