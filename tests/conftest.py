@@ -1,9 +1,11 @@
 """Tests run in parallel (pytest-xdist, ``-n 2`` in pyproject), except those marked ``realtime``: each of those
 runs alone, with no other test beside it on the machine.
 
-A ``realtime`` test runs against the wall clock (the SITL as a subprocess, the daemon, MAVLink over sockets,
-fixed ports): a CPU-bound test on the other core would starve it and change what it measures. Every other test
-is clocked by its caller (lockstep, seeded) and gives the same result at any speed.
+A ``realtime`` test flies the companion's closed loop against the wall clock (the daemon with the SITL, and the
+flight judged): a CPU-bound test on the other core would starve it and change what it measures. Every other test
+is clocked by its caller (lockstep, seeded) or judges only protocol and messages (MAVLink and camera over
+sockets, generous timeouts), and gives the same result at any speed. Ordinary tests run first, on both workers;
+the realtime ones after them, one at a time.
 
 The exclusion is a readers-writer lock on two files shared by the session's workers, held from a test's setup
 (its module's fixtures included) to its teardown: an ordinary test holds the ``run`` lock shared, a realtime
@@ -19,6 +21,12 @@ import tempfile
 from pathlib import Path
 
 import pytest
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Ordinary tests first (both workers busy), realtime ones last (one at a time): no worker waits idle for a
+    realtime test while the other has ordinary tests left."""
+    items.sort(key=lambda item: item.get_closest_marker("realtime") is not None)
 
 
 @pytest.hookimpl(wrapper=True)

@@ -7,8 +7,6 @@ import pytest
 
 from slot_companion.cli import COMMANDS, main
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 BAD_CONFIG = ["--config", "/nonexistent/overlay.yaml"]
 BAD_SET = ["--set", "ot_mpc.w_p=-1"]
 UNKNOWN_KEY = ["--set", "ot_mpc.no_such_key=1"]

@@ -10,8 +10,6 @@ from pydantic import ValidationError
 from slot_companion.cli import main
 from slot_companion.config import DEFAULT_CONFIG_PATH, ConfigError, load_config
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 REPO = Path(__file__).resolve().parents[1]
 
 

@@ -854,10 +854,10 @@ def _check_pilot_flight(cfg, f: FlightView, seen: dict) -> None:
         assert report["telemetry_loss_sink_m"] < 0.3
         seg = next(s for s in off if s[0] <= l0 <= s[1])
         assert seg[1] >= t_stop - 0.1, report["modes"]  # the holds got through: still OFFBOARD at the stop
-        # the failsafe's hold is the last pose the companion heard (frozen); the vehicle, moving then, brakes, overshoots
-        # and comes back to it (the autopilot's response: reported; 0.9 m from 1.6 m/s in one run, still coming back at
-        # l1). (From the failsafe on: before it, holds for a plan gone stale hold the pose of their time, which on a
-        # slow machine was 1.1 cm from the last one heard, a hold sent 0.08 s before the loss.)
+        # the failsafe's hold is the last pose the companion heard (frozen); the vehicle, moving then, brakes,
+        # overshoots and comes back to it (the autopilot's response: reported; 0.9 m from 1.6 m/s in one run, still
+        # coming back at l1). (From the failsafe on: before it, holds for a plan gone stale hold the pose of their
+        # time, which on a slow machine was 1.1 cm from the last one heard, a hold sent 0.08 s before the loss.)
         at_loss = f.positions(l0, l0 + 0.05)[0]
         holds = [m for t, d, m in f.recs if d == "out" and m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
                  and t_fs <= f.sim(t) <= t_stop]  # fmt: skip

@@ -17,8 +17,6 @@ from pymavlink.dialects.v20 import common as mav
 
 from slot_companion.mavlink.link import SIGNING_EPOCH_S, Endpoint, LinkError, MavlinkLink, parse_url, px4_mode_name
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 KEY = bytes.fromhex("00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff")
 OTHER_KEY = bytes(range(32))
 

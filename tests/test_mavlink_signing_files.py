@@ -18,8 +18,6 @@ from slot_companion.mavlink.link import (
     read_signing_timestamp,
 )
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 KEY_HEX = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
 T_WALL = 1.8e9  # s, a UNIX time in 2027
 

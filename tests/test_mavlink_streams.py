@@ -13,8 +13,6 @@ from pymavlink.dialects.v20 import common as mav
 import slot_companion.mavlink.link as link_mod
 from slot_companion.mavlink.link import LinkError, MavlinkLink
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 
 def hb(armed=False):
     base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)

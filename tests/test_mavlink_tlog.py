@@ -14,8 +14,6 @@ from pymavlink.dialects.v20 import common as mav
 
 from slot_companion.mavlink.link import LinkError, MavlinkLink
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 
 class Peer(asyncio.DatagramProtocol):
     def __init__(self) -> None:

@@ -26,8 +26,6 @@ from slot_companion.perception.sources import (
     open_frame_source,
 )
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 INTR = Intrinsics(457.0, 457.0, 319.5, 239.5, 640, 480)
 
 

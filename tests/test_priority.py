@@ -11,8 +11,6 @@ import pytest
 
 from slot_companion.runtime.priority import raise_to_realtime, restore
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 
 def _in_a_thread(fn):
     out = {}

@@ -29,8 +29,6 @@ from sitl.scenario import ScenarioError, load_scenario, scenario_from_dict
 from sitl.vehicle import SimVehicle
 from sitl.world import WorldLayout, build_world
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 SPEC = CameraSpec()
 FLOOR = build_world(WorldLayout(extent_m=(-30.0, 30.0, -30.0, 30.0), m_per_px=0.05, seed=0))  # all white
 DOWN = euler_zyx(0.0, math.pi / 2, 0.0)

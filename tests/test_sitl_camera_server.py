@@ -14,8 +14,6 @@ import pytest
 
 from sitl.camera_server import CameraServer, encode_frame
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 # Decoded here from the document, not imported from the server, so the test checks the spec.
 HEADER = struct.Struct("<4sHHQqHHI4ffIII")
 

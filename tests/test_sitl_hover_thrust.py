@@ -19,8 +19,6 @@ from sitl.airframe import load_airframe
 from sitl.mavlink_server import MavlinkServer
 from sitl.vehicle import SimVehicle
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_HOVER = 0.45
 

@@ -22,8 +22,6 @@ from sitl.mavlink_server import MavlinkServer, _Endpoint
 from sitl.runner import RunnerOptions, start_in_thread
 from sitl.vehicle import SimVehicle
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 HB_PERIOD_US = 100_000  # the SITL's heartbeat at 10 Hz in these tests
 
 

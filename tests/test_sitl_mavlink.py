@@ -20,8 +20,6 @@ from sitl.mavlink_server import (
 from sitl.rotations import euler_zyx, matrix_to_euler_zyx, matrix_to_quat, quat_to_rot
 from sitl.runner import RunnerOptions, start_in_thread
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 
 class Peer:
     """A ground station / companion: binds a free local UDP port, talks to whoever writes to it."""

@@ -21,8 +21,6 @@ from sitl.mavlink_server import enu_to_ned, quat_enu_flu_to_ned_frd
 from sitl.rotations import matrix_to_euler_zyx, quat_to_rot
 from sitl.runner import RunnerOptions, start_in_thread
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 
 def _free_udp_port() -> int:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

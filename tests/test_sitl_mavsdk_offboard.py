@@ -21,8 +21,6 @@ from sitl.mavlink_server import enu_to_ned
 from sitl.rotations import matrix_to_euler_zyx
 from sitl.runner import RunnerOptions, start_in_thread
 
-pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
-
 POS_TOL_M = 0.2
 VEL_TOL_M_S = 0.1
 
