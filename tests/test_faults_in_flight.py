@@ -878,6 +878,11 @@ def _check_pilot_flight(cfg, f: FlightView, seen: dict) -> None:
 # ------------------------------------------------------------------------------------------ flight 3: load
 LOAD_S = (9.0, 19.0)  # sim s: one busy process per core (other software on the onboard computer), from / until
 LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (to ~28 s sim: leaving overload may take 2 windows), then land
+# The control loop at 50 Hz in this flight: the load must be what overloads the computer, so the flight needs capacity
+# to spare without it. On a 2-3x slower CI machine (2026-12-21) the 100 Hz loop was overloaded from its first second
+# and never left it (the clearing check failed in every run); at 50 Hz there a run entered and left overload twice
+# before the load, was overloaded all through the load and gave it up 1.69 s after it.
+LOAD_SET = ("runtime.control_rate_hz=50",)
 
 
 def _load_script(clock: GcsClock, stop: threading.Event, seen: dict) -> None:
@@ -902,7 +907,7 @@ async def test_a_busy_process_per_core_sheds_perception_and_views_and_the_stream
     from slot_companion.runtime.service import serve
     from slot_companion.runtime.streamer import RESEND_PERIODS
 
-    cfg = load_config([], [*FLIGHT_SET, f"runtime.state_dir={tmp_path}"])
+    cfg = load_config([], [*FLIGHT_SET, f"runtime.state_dir={tmp_path}", *LOAD_SET])
     sitl = start_sitl(tmp_path, duration_s=90.0)
     clock, stop, seen = GcsClock(sitl.gcs_port), threading.Event(), {}
     loader = threading.Thread(target=_load_script, args=(clock, stop, seen), daemon=True)
