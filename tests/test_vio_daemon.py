@@ -80,8 +80,9 @@ def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tm
     # the failsafe ("navigation state invalid") at the first frames lost over the floor
     # the failsafe, on a machine that cannot run the VIO in real time: on a 2-3x slower one (2026-12-21) the perception
     # took 43-51 ms per frame at the 90th percentile (a 33 ms frame period), the estimate reached the planners up to
-    # 0.7 s old, past failsafe.state_timeout_s, and the flight ended in the failsafe "navigation state invalid" in 4
-    # of 5 runs (held on the autopilot's state, then landed); a run that completed there saw it at most 0.31 s old
+    # 0.7 s old, past failsafe.state_timeout_s, and the flight ended in the failsafe "navigation state invalid" in all
+    # 7 runs (held on the autopilot's state, then landed); with the control loop at 50 Hz 1 of 2 runs completed, the
+    # estimate at most 0.31 s old
     if result.status == "failsafe":
         assert "navigation state invalid" in result.reason, (result.reason, report)
         assert report["vo_age_max_s"] > cfg.failsafe.state_timeout_s, report  # the failsafe names what went stale
