@@ -167,23 +167,24 @@ def test_views_beyond_the_view_plans_end_look_at_the_object(pipe):
 
 
 def test_an_infeasible_view_plan_is_not_flown_the_camera_looks_at_the_object(pipe, monkeypatch):
-    """A view plan that misses (15) within its budget (on a slow machine every plan did: the camera followed its
-    greedy completion away from an object orbited at ~100 deg/s) is dropped: the views look at the object from
-    each cycle's path; a feasible plan is flown."""
+    """A view plan cut short by its time budget without meeting (15) (on a slow machine every plan was: the
+    camera followed its greedy completion away from an object orbited at ~100 deg/s) is dropped: the views look
+    at the object from each cycle's path. A feasible plan is flown, and so is one that searched all its samples
+    without a branch meeting (15) (few features: its views are the most informative found)."""
     pipe.reset()
     N = pipe.low_level.N
     path = np.tile([0.0, 0.0, 1.5], (N + 1, 1))
     obj = np.tile([1.5, 0.0, 0.1], (N + 1, 1))
     to_obj = (obj[0] - path[0]) / np.linalg.norm(obj[0] - path[0])
     away = np.tile([0.0, 1.0, 0.0], (N, 1))  # looking +y, away from the object
-    for feasible in (False, True):
-        seq = ViewSequence(away, np.ones(N), feasible, 80, 10, 0.005)
+    for feasible, timed_out in ((False, True), (True, False), (False, False)):
+        seq = ViewSequence(away, np.ones(N), feasible, 80, 10, 0.005, timed_out)
         monkeypatch.setattr(pipe.view_planner, "plan", lambda *a, seq=seq: seq)
         pipe._view_asked_t = None
         pipe._planned_views(0.0, np.array([1.0, 0.0, 0.0]), path, obj, {})  # asks for a plan
         assert pipe.plan_views() and pipe._view_info["feasible"] is feasible
         views = pipe._planned_views(0.0, np.array([1.0, 0.0, 0.0]), path, obj, {})
-        expected = [0.0, 1.0, 0.0] if feasible else to_obj
+        expected = to_obj if timed_out else [0.0, 1.0, 0.0]
         assert np.allclose(views[1:], expected), (feasible, views)
     pipe.reset()
 

@@ -184,6 +184,12 @@ def test_time_budget_bounds_the_call_on_the_injected_clock():
     S = cfg.view_planner.samples_per_step
     # about one extension per clock read until the budget, then the greedy completion (N steps)
     assert not seq.feasible and seq.samples <= 6 * S + N * (S + 1) and seq.elapsed_s <= 0.008
+    assert seq.timed_out  # (cut short by the budget: the pipeline does not fly it)
+    # the same search with time to spare ends on its samples: infeasible, not timed out
+    cfg = load_config([], ["view_planner.time_budget_s=10.0", "view_planner.max_samples=60"])
+    seq = ViewPlanner(cfg, clock=lambda: 0.0).plan(_dir(0.0, -0.4), _path(), _cluster(np.array([-4.0, 0, 0]), 50,
+                                                                                      0.3, rng), None)  # fmt: skip
+    assert not seq.feasible and not seq.timed_out
 
 
 def test_views_stay_in_the_gimbal_reach():

@@ -107,7 +107,8 @@ def view_information(
 @dataclass(frozen=True)
 class ViewSequence:
     """Result of one planning call: views c_k* (N, 3) for k = 1..N, their tr(I_k) (N,) in m^-2,
-    whether (15) holds, the number of evaluated views, the tree size and the time used (s)."""
+    whether (15) holds, the number of evaluated views, the tree size, the time used (s), and whether the
+    search ended on its time budget without a full branch (``timed_out``: infeasible for want of time)."""
 
     views_w: np.ndarray
     traces: np.ndarray
@@ -115,6 +116,7 @@ class ViewSequence:
     samples: int
     nodes: int
     elapsed_s: float
+    timed_out: bool = False
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -269,10 +271,12 @@ class ViewPlanner:
         samples = 0
         goal = -1
         t_loop = self.clock()
+        timed_out = False
         while samples < cap:
             now = self.clock()
             per_ext = (now - t_loop) / n_ext if n_ext else 0.0
             if now + per_ext * (N - deepest + 1) >= deadline:  # keep time to complete a partial branch
+                timed_out = True
                 break
             n_ext += 1
             target = self._random_reachable(1)[0]
@@ -335,4 +339,5 @@ class ViewPlanner:
             samples=samples,
             nodes=len(views),
             elapsed_s=self.clock() - t_start,
+            timed_out=timed_out and goal < 0,
         )

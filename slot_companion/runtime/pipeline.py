@@ -29,7 +29,8 @@ One :meth:`Pipeline.step` (frames: world ENU, body FLU, quaternions w x y z):
    (a failed solve: the previous path shifted, for up to ``failsafe.max_consecutive_solver_failures``
    cycles, then a position hold). The view planner at ``runtime.view_planner_rate_hz`` on that path
    and the feature map -> view sequence c_k* (shifted by the elapsed time between planning calls); a plan
-   that misses (15) (infeasible) is not flown: the views look at the object, from each cycle's path.
+   cut short by its time budget without meeting (15) is not flown: the views look at the object, from each
+   cycle's path.
    Object never seen (``search``) or lost (``lost``): brake at ``HOLD_BRAKE_M_S2`` and hold where that
    stops; the camera looks at the predictor's constant-velocity extrapolation for ``LOST_LOOK_S`` (lost),
    nearly straight down, then sweeps its azimuth at ``SEARCH_SWEEP_RAD_S`` at the elevation of a point on
@@ -461,13 +462,16 @@ class Pipeline:
         t, view0, path, obj, feats = req
         try:
             seq = self.view_planner.plan(view0, path[1:], feats, obj[1:])
-            # an infeasible plan (no view sequence meets (15) within the budget) is not flown: the camera looks at
-            # the object from the path of each cycle, the object's priority over the features
-            self._views = (t, np.vstack([view0 / np.linalg.norm(view0), seq.views_w])) if seq.feasible else None
+            # a plan cut short by its time budget without a full branch (a slow machine) is not flown: the camera
+            # looks at the object from the path of each cycle (the object first); one that searched its samples
+            # and found no branch meeting (15) (few features) is flown, its views the most informative it found
+            flown = seq.feasible or not seq.timed_out
+            self._views = (t, np.vstack([view0 / np.linalg.norm(view0), seq.views_w])) if flown else None
             self._counts["view_plans"] += 1
             self._counts["view_infeasible"] += not seq.feasible
-            self._view_info = {"feasible": bool(seq.feasible), "samples": int(seq.samples),
-                               "min_trace": _f(np.min(seq.traces)), "features": int(len(feats)),
+            self._view_info = {"feasible": bool(seq.feasible), "timed_out": bool(seq.timed_out),
+                               "samples": int(seq.samples), "min_trace": _f(np.min(seq.traces)),
+                               "features": int(len(feats)),
                                "elapsed_ms": _f(seq.elapsed_s * 1e3)}  # fmt: skip
         except ValueError as exc:  # degenerate input: look at the object
             self._view_info = {"error": str(exc)}
