@@ -7,10 +7,10 @@ is clocked by its caller (lockstep, seeded) or judges only protocol and messages
 sockets, generous timeouts), and gives the same result at any speed. Ordinary tests run first, on both workers;
 the realtime ones after them, one at a time.
 
-The exclusion is a readers-writer lock on two files shared by the session's workers, held from a test's setup
-(its module's fixtures included) to its teardown: an ordinary test holds the ``run`` lock shared, a realtime
-test exclusively; a realtime test first takes the ``turn`` lock, which an ordinary test passes through before it
-starts, so that a waiting realtime test is not starved by a stream of short tests on the other worker.
+The exclusion is a readers-writer lock on a file shared by the session's workers, held from a test's setup (its
+module's fixtures included) to its teardown: an ordinary test holds it shared, a realtime test exclusively. An
+ordinary test does not wait behind a realtime one that waits (flock grants a shared lock while an exclusive one
+waits): the ordinary tests, all sorted first, are done on both workers before the realtime ones run.
 """
 
 from __future__ import annotations
@@ -37,17 +37,9 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem):
     d = Path(tempfile.gettempdir()) / f"slot-companion-tests-{run_id}"
     d.mkdir(exist_ok=True)
     realtime = item.get_closest_marker("realtime") is not None
-    with open(d / "turn.lock", "a+") as turn, open(d / "run.lock", "a+") as run:
-        if realtime:
-            fcntl.flock(turn, fcntl.LOCK_EX)  # no ordinary test starts from now on ...
-            fcntl.flock(run, fcntl.LOCK_EX)  # ... and the one running has ended
-        else:
-            fcntl.flock(turn, fcntl.LOCK_SH)  # waits while a realtime test runs or waits to
-            fcntl.flock(run, fcntl.LOCK_SH)
-            fcntl.flock(turn, fcntl.LOCK_UN)
+    with open(d / "run.lock", "a+") as run:
+        fcntl.flock(run, fcntl.LOCK_EX if realtime else fcntl.LOCK_SH)  # realtime: once nothing else runs
         try:
             return (yield)
         finally:
             fcntl.flock(run, fcntl.LOCK_UN)
-            if realtime:
-                fcntl.flock(turn, fcntl.LOCK_UN)

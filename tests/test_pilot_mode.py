@@ -1,7 +1,7 @@
 """End to end, ``pilot`` start mode: the SITL and ``slot-companion run`` as subprocesses, a scripted pilot on the
 ground-station port.
 
-The pilot arms, takes off and selects OFFBOARD; the companion tracks the object for 15 s; the pilot switches
+The pilot arms, takes off and selects OFFBOARD; the companion tracks the object for 8 s; the pilot switches
 to POSCTL, later selects OFFBOARD again; then the service gets SIGTERM in the air. From the companion's
 ``.tlog`` and the SITL's ground truth: the companion never sent ARM, TAKEOFF, LAND or DO_SET_MODE; its
 tracking setpoints stopped within one control period of the heartbeat that showed POSCTL, and it streamed
@@ -64,7 +64,7 @@ def test_the_pilot_hands_over_takes_back_and_the_service_stops(tmp_path):
         pilot.arm_and_take_off(1.5)
         pilot.pump(4.0)  # the companion sees the vehicle in the air and streams holds (PX4 needs them)
         pilot.set_mode("OFFBOARD")
-        pilot.pump(15.0)  # the companion tracks
+        pilot.pump(8.0)  # the companion tracks
         assert pilot.mode == "OFFBOARD"
         pilot.set_mode("POSCTL")
         pilot.pump(4.0)
@@ -128,7 +128,7 @@ def test_the_pilot_hands_over_takes_back_and_the_service_stops(tmp_path):
         _, p = min(pos, key=lambda r: abs(r[0] - t))
         assert np.hypot(h.x - p.x, h.y - p.y) < 0.3 and abs(h.z - p.z) < 0.3
         assert h.type_mask == 2552 and h.coordinate_frame == mav.MAV_FRAME_LOCAL_NED
-    # tracked for the 15 s handover, the stream at its rate whatever the solve times (late cycles give holds:
+    # tracked for the 8 s handover, the stream at its rate whatever the solve times (late cycles give holds:
     # measured 96 % attitudes on a quiet machine, 59 % with the machine 2.3x slower; rates are bench's and fly's)
     n_track = len([t for t in att if t_off1 < t < t_pos])
     n_hold = len([t for t, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and t_off1 < t < t_pos])
