@@ -60,15 +60,17 @@ def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tm
         errs.append(np.linalg.norm(np.asarray(vo["p_w_m"]) - truth))
     errs = np.asarray(errs)
     # how old the estimate the planners got was (the perception process behind its camera on a slow machine)
-    report["vo_age_max_s"] = round(max(r["status"]["t_s"] - r["status"]["vo"]["t_s"] for r in cycles
-                                       if (r["status"].get("vo") or {}).get("t_s") is not None), 3)  # fmt: skip
+    ages = [r["status"]["t_s"] - r["status"]["vo"]["t_s"] for r in cycles
+            if (r["status"].get("vo") or {}).get("t_s") is not None]  # fmt: skip
+    report["vo_age_max_s"] = round(max(ages, default=0.0), 3)
     # flown on it: the planners' state is the VIO's, valid also while it coasts on the IMU (lost to vision)
     navs = [r["status"].get("nav") or {} for r in cycles]
     report["nav_valid_share"] = round(float(np.mean([bool(n.get("valid")) for n in navs])), 3)
     report["nav_coasting_share"] = round(float(np.mean([bool(n.get("coasting")) for n in navs])), 3)
     report["object_in_image_pct"] = s["ground_truth"]["object_in_image_pct"]
-    report.update(vio_cycles=len(errs), vio_lost_cycles=lost, vio_error_median_m=round(float(np.median(errs)), 4),
-                  vio_error_max_m=round(float(np.max(errs)), 4))  # fmt: skip
+    report.update(vio_cycles=len(errs), vio_lost_cycles=lost,  # (none before an early failsafe: a CI run here)
+                  vio_error_median_m=round(float(np.median(errs)), 4) if len(errs) else None,
+                  vio_error_max_m=round(float(np.max(errs)), 4) if len(errs) else None)  # fmt: skip
     print("vio in the daemon:", report)
     # measured (4 runs, flown on the VIO): 529-766 tracking cycles with an estimate, lost to vision in 11-15 % of
     # them (the ellipse floor is poor in corners: the VIO coasts on the IMU, 10-16 % of all cycles), error median
