@@ -339,5 +339,5 @@ class ViewPlanner:
             samples=samples,
             nodes=len(views),
             elapsed_s=self.clock() - t_start,
-            timed_out=timed_out and goal < 0,
+            timed_out=timed_out,  # (a break on the budget leaves no full branch)
         )
