@@ -130,6 +130,7 @@ class SitlRunner:
             self.close()
             raise
         self.overruns = 0
+        self.slipped_s = 0.0  # simulated s the clock slipped (MAX_LAG_S): wall time the simulation never ran
         self.frames = 0
         self.frames_lost = 0  # frames a camera_stall fault swallowed
         self._fault_state = [0] * len(self.faults.faults)  # per fault: 0 pending, 1 running, 2 ended
@@ -269,6 +270,7 @@ class SitlRunner:
         obj = self.scenario.robot.position_w_m(t).tolist() if self.scenario is not None else None
         row = {
             "t_s": round(t, 6),
+            "slipped_s": round(self.slipped_s, 4),
             "pos_w_m": v.pos_w_m.tolist(),
             "q_wb": v.q_wb.tolist(),
             "vel_w_m_s": v.vel_w_m_s.tolist(),
@@ -307,6 +309,7 @@ class SitlRunner:
             target = sim0 + (time.monotonic() - wall0) * speed
             if target - v.t_s > MAX_LAG_S:  # too slow to keep up: slip the clock instead of spiralling
                 self.overruns += 1
+                self.slipped_s += target - v.t_s
                 sim0, wall0 = v.t_s, time.monotonic()
                 target = v.t_s
             while v.t_s + step_s <= target + 1e-9:

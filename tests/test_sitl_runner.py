@@ -78,3 +78,35 @@ def test_bad_input_exits_2_with_one_line(args, words):
     cmd, env = _sitl(*args, "--no-camera")
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_clock_too_slow_to_keep_up_slips_and_the_ground_truth_says_how_much(tmp_path, monkeypatch):
+    """A 1 s stall of the wall clock (a starved process) is not caught up: the clock slips by it, counted in
+    each later ground-truth row's ``slipped_s``, and the mission summary adds it to the offboard time."""
+    import types
+
+    import sitl.runner as runner_mod
+    from slot_companion.config import load_config
+    from slot_companion.evaluation.sitl_mission import ground_truth_summary
+
+    calls = [0]
+
+    def monotonic():  # 1 ms of wall time per call, and a 1 s stall at the 300th call
+        calls[0] += 1
+        return 0.001 * calls[0] + (1.0 if calls[0] >= 300 else 0.0)
+
+    monkeypatch.setattr(runner_mod, "time", types.SimpleNamespace(monotonic=monotonic))
+    log = tmp_path / "gt.jsonl"
+    opts = runner_mod.RunnerOptions(scenario=None, endpoints=(f"udpout:127.0.0.1:{_free_port()}",), camera=False,
+                                    log_path=log, duration_s=0.6)  # fmt: skip
+    with runner_mod.SitlRunner(opts) as r:
+        assert r.run() is runner_mod.RunStatus.DURATION
+        assert r.overruns == 1 and 0.99 < r.slipped_s < 1.01  # the stall, less < 1 step the loop had not run
+    rows = [json.loads(s) for s in log.read_text().splitlines()[1:]]
+    slips = sorted({row["slipped_s"] for row in rows})
+    assert slips[0] == 0.0 and len(slips) == 2 and 0.99 < slips[1] < 1.01
+    # the same log, as if flown in OFFBOARD: the summary gives the simulated and the slipped seconds apart
+    log.write_text("\n".join(json.dumps(dict(row, mode="OFFBOARD")) for row in rows) + "\n")
+    gt = ground_truth_summary(log, load_config([]).camera)
+    assert gt["offboard_slipped_s"] == round(slips[1], 2)
+    assert abs(gt["offboard_s"] - (rows[-1]["t_s"] - rows[0]["t_s"])) < 0.01

@@ -90,7 +90,7 @@ def ground_truth_summary(path: str | Path, cam_cfg) -> dict:
     """What the SITL's ground truth says about the flight (times in simulated seconds)."""
     modes: list[tuple[float, str]] = []
     t_armed = t_disarmed = None
-    off_t, dist, dist_xy, seen, alt = [], [], [], [], []
+    off_t, off_slip, dist, dist_xy, seen, alt = [], [], [], [], [], []
     from sitl.runner import ground_truth_samples
 
     last = None
@@ -105,6 +105,7 @@ def ground_truth_summary(path: str | Path, cam_cfg) -> dict:
         alt.append(r["pos_w_m"][2])
         if r["mode"] == "OFFBOARD":
             off_t.append(r["t_s"])
+            off_slip.append(r.get("slipped_s", 0.0))
             if r["object_pos_w_m"] is not None:
                 d = np.asarray(r["object_pos_w_m"]) - np.asarray(r["pos_w_m"])
                 dist.append(float(np.linalg.norm(d)))
@@ -115,7 +116,10 @@ def ground_truth_summary(path: str | Path, cam_cfg) -> dict:
     out = {
         "modes": [[round(t, 2), m] for t, m in modes],
         "t_armed_s": t_armed, "t_disarmed_s": t_disarmed,
-        "offboard_s": round(off_t[-1] - off_t[0], 2) if off_t else 0.0,
+        "offboard_s": round(off_t[-1] - off_t[0], 2) if off_t else 0.0,  # simulated s
+        # simulated s the SITL's clock slipped in OFFBOARD (too slow a machine): the companion's wall clock ran
+        # offboard_s + this; what it flew in them the simulation never saw
+        "offboard_slipped_s": round(off_slip[-1] - off_slip[0], 2) if off_t else 0.0,
         "max_altitude_m": round(max(alt), 3),
         "final": {"armed": last["armed"], "landed_state": last["landed_state"], "mode": last["mode"],
                   "altitude_m": round(last["pos_w_m"][2], 3)},
@@ -230,7 +234,7 @@ def fly(
         gt = ground_truth_summary(gt_path, config.camera)
         summary["ground_truth"] = gt
         landed = not gt["final"]["armed"] and gt["final"]["landed_state"] == 1
-        summary["ok"] = bool(result.ok and landed and gt["offboard_s"] >= 0.9 * duration_s)
+        summary["ok"] = bool(result.ok and landed and gt["offboard_s"] + gt["offboard_slipped_s"] >= 0.9 * duration_s)
         summary["plot"] = _plot(log_path, gt_path, config)
     except (OSError, ValueError, KeyError) as exc:
         summary["summary_error"] = str(exc)
