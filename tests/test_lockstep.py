@@ -133,17 +133,34 @@ def test_object_lost_with_land_action_ends_the_run_landing():
 
 
 def test_flying_on_the_visual_inertial_estimate_holds():
-    """lab_station, 4 s, naive chasing on the vision state: with the SITL's IMU, the VIO bridges the
-    feature-poor views of the search (measured: ATE 1.0 cm, lost 0.03 s, no reset). Bounds with margin: VIO ATE
-    <= 5 cm, lost <= 0.1 s, no reset; VO alone's ATE at least 1.2x the VIO's (measured 1.38x, deterministic).
-    (VO alone re-anchored here, 4 resets, while the search's hold was a step back to where it began; since the
-    hold brakes smoothly it holds too: ATE 1.4 cm, no reset. The VIO's bridging is shown in test_vio_sitl.py.)"""
+    """lab_station, 4 s, naive chasing on the vision state, without the chase's localizability term (which
+    keeps the features in view here: VO alone then holds as well, 1.46 vs 1.30 cm): with the SITL's IMU, the VIO
+    bridges the feature-poor views of the search (measured: ATE 1.16 cm, lost 0.03 s, no reset; VO alone 7.2 cm,
+    3 resets). Bounds with margin: VIO ATE <= 5 cm, lost <= 0.1 s, no reset; VO alone's ATE at least 1.2x the
+    VIO's (deterministic). The VIO's bridging is shown in test_vio_sitl.py too."""
     from slot_companion.config import SITL_SENSOR_PATH
 
-    base = ["runtime.state_source=vision", "ot_mpc.w_p=0"]
+    base = ["runtime.state_source=vision", "ot_mpc.w_p=0", "ot_mpc.w_features=0"]
     vio = run_lockstep(load_config([SITL_SENSOR_PATH], [*base, "runtime.vision_estimator=vio"]), "lab_station", 4.0)
     vo = run_lockstep(load_config([SITL_SENSOR_PATH], [*base, "runtime.vision_estimator=vo"]), "lab_station", 4.0)
     assert vio.exit_status is ExitStatus.COMPLETED and vo.exit_status is ExitStatus.COMPLETED
     a, b = vio.metrics["vo"], vo.metrics["vo"]
     assert a["frames"] >= 110 and a["resets"] == 0 and a["lost_s"] <= 0.1 and a["ate_m"] <= 0.05, a
     assert b["ate_m"] >= 1.2 * a["ate_m"], (a, b)
+
+
+def test_resets_count_re_anchors_after_a_steady_fix_not_the_starts_anchoring_attempts():
+    """A start that sees few features tries to anchor every frame, with short fixes between (the reset counter
+    climbs 0..5): its initialization, not re-anchors. Once localized for 1 s (30 frames), each reset is one."""
+    from slot_companion.evaluation.lockstep import _vo_metrics
+
+    n = 80
+    lost = [True] * 3 + [False] * 5 + [True] * 2 + [False] * 40 + [True] * 5 + [False] * 25
+    reset = [0, 1, 2] + [2] * 5 + [3, 5] + [5] * 40 + [5, 5, 5, 5, 6] + [6] * 25
+    p = [[0.01 * i, 0.0, 1.0] for i in range(n)]
+    s = {"vo_p": p, "p_cam_vo": p, "t": np.arange(n) / 30.0, "vo_lost": lost, "vo_reset": reset,
+         "vo_R": [None] * n, "R_cam_vo": [None] * n}  # fmt: skip
+    m = _vo_metrics(s, 1.0 / 30.0)
+    assert m["resets"] == 1 and m["lost_s"] == round(10 / 30.0, 2)  # the start's lost frames count
+    s["vo_lost"] = [True] * n  # never localized: no re-anchor either
+    assert _vo_metrics(s, 1.0 / 30.0)["resets"] == 0

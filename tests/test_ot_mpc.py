@@ -150,3 +150,52 @@ def test_below_the_altitude_band_it_still_plans_a_climb():
     assert res.status is PlanStatus.OK
     assert res.u0[2] > 0.5 and res.x_pred[-1, 2] > res.x_pred[0, 2] + 0.2
     assert res.extras["altitude_slack_max_m"] > 0.0
+
+
+def test_feature_direction_points_from_the_object_to_the_features_and_says_how_one_sided_they_are():
+    from slot_companion.planning.ot_mpc import feature_direction
+
+    rng = np.random.default_rng(0)
+    obj = np.array([1.0, 1.0, 0.1])
+    wall = np.column_stack([rng.uniform(-6, 6, 200), np.full(200, 5.0), rng.uniform(0, 3, 200)])  # a north wall
+    u = feature_direction(wall, obj)
+    assert u[1] > 0.7 and abs(u[0]) < 0.3 and np.linalg.norm(u) <= 1.0
+    ang = rng.uniform(0, 2 * np.pi, 400)
+    floor = np.column_stack([1.0 + 3 * np.cos(ang), 1.0 + 3 * np.sin(ang), np.zeros(400)])  # all around, level
+    assert np.linalg.norm(feature_direction(floor, obj)) < 0.1
+    assert feature_direction(np.zeros((0, 3)), obj) is None
+    assert feature_direction([[1.2, 1.1, 0.2]], obj) is None  # within 0.5 m of the object: no direction
+
+
+def _fly(mpc, x0, pt, u_f, steps):
+    """Closed loop on the plan itself: each cycle starts at the previous plan's first step (dt later)."""
+    x = x0
+    for k in range(steps):
+        res = mpc.solve(x, pt, k * mpc.dt_s, u_f)
+        assert res.status is PlanStatus.OK, res.message
+        x = res.x_pred[1]
+    return x
+
+
+def test_the_chase_moves_round_to_look_at_the_object_toward_the_features():
+    """Features north of a static object, the naive chaser at rest north-north-east of it (looking south, at
+    nothing): with the localizability term it moves round to the south side (measured: in 11-12 s, round the
+    east, climbing to 1.47 m on the way; cos 0.98 at 15 s), inside the distance band; without it (w_features 0)
+    it stays where it is."""
+    u_f = np.array([0.0, 0.8, 0.1])
+    x0 = _state(p_b=(0.4, 1.55, 0.8))  # 1.65 m from the object at (0, 0, 0)
+    on = OtMpc(load_config(overrides=["ot_mpc.w_p=0"]))
+    x = _fly(on, x0, _static(on), u_f, 150)
+    e = -x[:3]  # vehicle -> object
+    assert e[1] / np.linalg.norm(e[:2]) > 0.9  # looking north: cos of the angle from north > 0.9
+    assert 1.45 < np.linalg.norm(x[:3]) < 1.85
+    off = OtMpc(load_config(overrides=["ot_mpc.w_p=0", "ot_mpc.w_features=0"]))
+    x = _fly(off, x0, _static(off), u_f, 150)
+    np.testing.assert_allclose(x[:3], x0[:3], atol=0.05)
+
+
+def test_a_bad_feature_direction_gives_failed(mpc):
+    res = mpc.solve(_state(), _static(mpc), 0.0, np.array([np.nan, 0.0, 0.0]))
+    assert res.status is PlanStatus.FAILED and "feature direction" in res.message
+    res = mpc.solve(_state(), _static(mpc), 0.0, np.zeros(2))
+    assert res.status is PlanStatus.FAILED

@@ -368,3 +368,16 @@ def test_vision_state_lost_holds_on_the_autopilot_state_and_hovers_without_any()
     out = p.step(CycleInputs(stale, _state(0.0), None))
     assert out.status["mode"] == "nav_invalid" and out.setpoint.source == "fallback_hover"
     _check_bounds(out.setpoint, cfg)
+
+
+def test_ot_mpc_is_given_the_direction_of_the_feature_map_from_the_object(pipe, monkeypatch):
+    pipe.reset()
+    pos, tilt = (-1.6, 0.0, 1.5), float(np.arctan2(1.4, 1.6))
+    pipe.step(CycleInputs(0.0, _state(0.0, pos, tilt=tilt), _frame_of_object(0.0, pos, tilt)))
+    pipe._features_w_m = np.column_stack([np.linspace(-5, 5, 50), np.full(50, 5.0), np.ones(50)])  # a north wall
+    seen = []
+    real = pipe.ot_mpc.solve
+    monkeypatch.setattr(pipe.ot_mpc, "solve", lambda x0, pt, t, u_f=None: seen.append(u_f) or real(x0, pt, t, u_f))
+    out = pipe.step(CycleInputs(DT, _state(DT, pos, tilt=tilt), None))
+    assert out.status["ot_mpc"]["status"] == "ok" and len(seen) == 1
+    assert seen[0] is not None and seen[0][1] > 0.7 and abs(seen[0][0]) < 0.2

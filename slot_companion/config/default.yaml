@@ -68,6 +68,10 @@ ot_mpc:                           # OCP (11)
   objective: a_optimal            # [chosen: see above]
   # w_p [paper: w_p = 0 is the naive-chasing baseline; value chosen: the references' objective check, 20]
   w_p: 20.0                       # information weight; 0 gives naive chasing [see above]
+  # w_features [not in the paper; chosen: per unit of 1 - cos per stage, so that the far side of the object from
+  # the map's features (2 |u_f| w_f ~ 2.4 at |u_f| 0.8) costs about what an orbit's information gain is worth
+  # (w_p x 0.1 of log tr P): the chase moves round to look at the object toward the features]
+  w_features: 1.5                 # localizability weight w_f (ot_mpc.py); 0 = the paper's chase
   w_v: [0.5, 0.5, 0.5]            # (m/s)^-2, W_v diagonal [chosen: hand-set]
   w_u: [0.1, 0.1, 0.1]            # (m/s^2)^-2, W_u diagonal [chosen: hand-set]
   v_max_m_s: [2.0, 2.0, 1.0]      # m/s, |v| bound per world axis [chosen: vehicle class]

@@ -149,6 +149,7 @@ class OtMpcConfig(_Section):
     dt_s: Pos
     objective: Literal["trace_info", "a_optimal", "d_optimal"]
     w_p: NonNeg
+    w_features: NonNeg
     w_v: NonNegVec3
     w_u: NonNegVec3
     v_max_m_s: PosVec3

@@ -17,8 +17,9 @@ Protocol (the paper's):
   ``runtime.vision_estimator: vio``).
 
 **Failed** (Table II; defined here once): the localization declared itself lost for more than
-``FAILED_LOST_S`` in total, or re-anchored (reset) at least once, or the flight did not complete
-(a failsafe landing, OFFBOARD lost, the geofence, a crash). A failed row has no ATE / RPE.
+``FAILED_LOST_S`` in total, or re-anchored (reset) at least once after its start-up (the first 1 s
+localized without a break, ``lockstep.STEADY_FIX_S``), or the flight did not complete (a failsafe
+landing, OFFBOARD lost, the geofence, a crash). A failed row has no ATE / RPE.
 """
 
 from __future__ import annotations

@@ -391,9 +391,14 @@ def _metrics(s: dict, config: Config, last_status: dict, name: str, duration: fl
     return m
 
 
+STEADY_FIX_S = 1.0  # s localized without a break that ends the localization's start-up (_vo_metrics)
+
+
 def _vo_metrics(s: dict, frame_dt_s: float) -> dict | None:
     """VO scored against the true camera at each estimate's frame: ATE (SE(3)-aligned), RPE over 1 s,
-    lost share and total lost time (frames lost x the frame period, s), resets (re-anchors)."""
+    lost share and total lost time (frames lost x the frame period, s), resets (re-anchors once it has been
+    localized for ``STEADY_FIX_S`` without a break: the anchoring attempts of a start that sees few features
+    yet are its initialization, not re-anchors; its lost frames do count in the lost time)."""
     idx = [i for i, p in enumerate(s["vo_p"]) if p is not None and all(v is not None for v in p)]
     if len(idx) < 3:
         return None
@@ -401,7 +406,13 @@ def _vo_metrics(s: dict, frame_dt_s: float) -> dict | None:
     gt = np.array([s["p_cam_vo"][i] for i in idx], float)  # the true camera at each estimate's frame
     tt = s["t"][idx]
     lost = np.array([bool(s["vo_lost"][i]) for i in idx])
-    resets = [int(s["vo_reset"][i]) for i in idx if s["vo_reset"][i] is not None]
+    steady, run0 = len(idx), None  # the first frame of the first STEADY_FIX_S localized without a break
+    for k in range(len(idx)):
+        run0 = None if lost[k] else (k if run0 is None else run0)
+        if run0 is not None and tt[k] - tt[run0] >= STEADY_FIX_S - 1e-9:
+            steady = run0
+            break
+    resets = [int(s["vo_reset"][i]) for i in idx[steady:] if s["vo_reset"][i] is not None]
     out = {"frames": len(idx), "lost_share": _r(lost.mean(), 3), "lost_s": _r(lost.sum() * frame_dt_s, 2),
            "resets": (max(resets) - min(resets)) if resets else 0, "ate_m": _r(ate_rmse(est, gt), 4),
            "final_error_m": _r(np.linalg.norm(est[-1] - gt[-1]), 4)}  # fmt: skip

@@ -8,12 +8,22 @@ u = a_b (m/s^2) (10). The transition is RK4 (at least ``integrator_substeps`` su
 where Q = ``object_estimator.process_noise_m2_s`` I, f_meas = min(``camera.rate_hz``, 1 / (2 tau)) the
 effective independent measurements per second (so f_meas M is the information rate the real filter
 receives, see ``information_filter``) and p_T(t) is linear between the predictor's p_T,k*
-(parameters). Cost: sum_k w_p phi(S_k) + v_k^T W_v v_k + sum_k u_k^T W_u u_k,
+(parameters). Cost: sum_k w_p phi(S_k) + v_k^T W_v v_k + w_f L_k + sum_k u_k^T W_u u_k,
 with phi selected by ``ot_mpc.objective``:
 
 - ``trace_info``  phi = -log tr S      (the paper's)
 - ``a_optimal``   phi =  log tr S^-1   (A-optimal: log of tr P)
 - ``d_optimal``   phi = -log det S     (D-optimal)
+
+and the localizability term L_k = |u_f| - u_f . e_k / |e_k| (|u_f| (1 - cos) of the angle from u_f),
+e_k = p_T,k - p_b,k, u_f the feature direction (:func:`feature_direction`, a parameter): zero when the
+vehicle looks at the object toward the feature map's features, 2 |u_f| from the opposite side, whatever
+the distance (a term that grew with |e_k| drew the vehicle over the object, looking down at a blank floor;
+in 3-D, looking steeply down at the object while the features stand on walls costs too). In the QP it
+has its Gauss-Newton Hessian |u_f| J^T J, J = d(e/|e|)/dp_b = (I - e e^T / |e|^2) / |e|. Not in the paper:
+its chase knows only the object, and in a room textured on one side the camera, which must keep the
+object in view, then faces blank walls for whole laps (Table II Failed, docs/results/tables.md).
+w_f = ``ot_mpc.w_features``.
 
 Bounds: |v| <= v_max (k >= 1) and |u| <= u_max hard; the distance band d_min <= |p_b - p_T,k*| <= d_max
 and the altitude band z_min <= z <= z_max (k >= 1) soft, with slacks on d^2 and z (exact L1 penalty
@@ -49,6 +59,7 @@ NSLACK = 2  # per stage: distance band (on d^2), altitude band
 _VECH = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # (9)
 _REG = 1e-6  # diagonal regularisation of the QP Hessian (scaled variables)
 _MIN_RANGE_M = 1e-3
+_FEATURE_EPS_M = 0.1  # m, smooths the localizability term's direction e / |e| near the object
 _HPIPM_STATUS = {
     "1": "iteration limit",
     "2": "minimum step length: usually an infeasible problem (state bounds that cannot hold)",
@@ -138,6 +149,7 @@ class OtMpc:
         self.dt_s = c.dt_s
         self.mode = c.mode
         self.w_p = c.w_p
+        self.w_f = c.w_features
         e_rho, e_beta = config.sensor_model.e_rho, config.sensor_model.e_beta
         q = config.object_estimator.process_noise_m2_s
         rate_hz = information_rate_hz(config.camera.rate_hz, config.object_estimator.noise_correlation_s)
@@ -208,6 +220,8 @@ class OtMpc:
         U = [ca.SX.sym(f"u{k}", NU + NSLACK) for k in range(N)]
         P_x0 = ca.SX.sym("p_x0", NX)
         P_t = ca.SX.sym("p_t", 3, N + 1)
+        P_f = ca.SX.sym("p_f", 3)  # feature direction u_f (|u_f| <= 1)
+        u_f_norm = ca.sqrt(ca.dot(P_f, P_f))
         inf = np.inf
         vmax, umax = np.array(c.v_max_m_s), np.array(c.u_max_m_s2)
         self._umax = umax
@@ -227,6 +241,11 @@ class OtMpc:
             hx = ca.SX(NX, NX)  # structurally sparse
             hx[3:6, 3:6] = ca.diag(2 * np.array(c.w_v))
             hx[6:, 6:] = self.w_p * hphi_k
+            if k > 0 and self.w_f > 0:
+                e = P_t[:, k] - X[k][:3]
+                ne = ca.sqrt(ca.dot(e, e) + _FEATURE_EPS_M**2)
+                J += self.w_f * (u_f_norm - ca.dot(P_f, e) / ne)
+                hx[:3, :3] = self.w_f * u_f_norm * (ca.SX.eye(3) - e @ e.T / ne**2) / ne**2
             hess_blocks.append(hx)
             if k == N:
                 break
@@ -244,7 +263,7 @@ class OtMpc:
             ubg += [0.0] * NX + [inf, c.d_max_m**2, inf, c.z_max_m]
 
         wv = ca.vertcat(*w)
-        pv = ca.vertcat(P_x0, ca.vec(P_t))
+        pv = ca.vertcat(P_x0, ca.vec(P_t), P_f)
         gv = ca.vertcat(*g)
         nw = int(wv.numel())
         # objective-only convexified Hessian, block-diagonal in the variable order above
@@ -331,11 +350,14 @@ class OtMpc:
         w[self._idx_sz] = np.maximum(0.0, np.maximum(c.z_min_m - X[1:, 2], X[1:, 2] - c.z_max_m))
         return w
 
-    def solve(self, x0: np.ndarray, p_t_pred_w_m: np.ndarray, t_s: float | None = None) -> PlanResult:
+    def solve(
+        self, x0: np.ndarray, p_t_pred_w_m: np.ndarray, t_s: float | None = None, feature_dir: np.ndarray | None = None
+    ) -> PlanResult:
         """One control cycle: plan from the state ``x0`` (12,) against p_T,k* ``p_t_pred_w_m`` (N+1, 3).
 
         ``t_s`` (s) is the caller's clock; the warm start is shifted by the time since the previous
-        solve (by one stage dt when not given).
+        solve (by one stage dt when not given). ``feature_dir``: u_f (3,) of :func:`feature_direction`
+        (None: no features known, the localizability term is off).
 
         Never raises for bad numbers: non-finite or malformed input, a non-positive-definite S, a QP
         failure or a non-finite solution give ``PlanStatus.FAILED`` (and reset the warm start).
@@ -350,6 +372,10 @@ class OtMpc:
             return self._failed("non-finite state or object prediction", t0)
         if t_s is not None and not np.isfinite(t_s):
             return self._failed(f"non-finite time t_s {t_s}", t0)
+        u_f = np.zeros(3) if feature_dir is None else np.asarray(feature_dir, float).ravel()
+        if u_f.shape != (3,) or not np.all(np.isfinite(u_f)):
+            return self._failed(f"bad feature direction {u_f!r}; want 3 finite numbers", t0)
+        u_f = u_f / max(1.0, float(np.linalg.norm(u_f)))
         lam, vecs = np.linalg.eigh(unvech(x0[6:]))
         if lam[0] <= 0.0:
             return self._failed("information matrix S is not positive definite", t0)
@@ -363,7 +389,7 @@ class OtMpc:
         w0 = self._initial_guess(x0s, pt, t_s)
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[self._idx_x[0]] = ubw[self._idx_x[0]] = x0s  # x_0 = x(t)
-        p = np.concatenate([x0, pt.ravel()])  # ca.vec of the 3 x (N+1) parameter = row-major (N+1, 3)
+        p = np.concatenate([x0, pt.ravel(), u_f])  # ca.vec of the 3 x (N+1) parameter = row-major (N+1, 3)
         try:
             if self._nlp is None:
                 w, iters, ok, ret = self._rti_step(w0, p, lbw, ubw)
@@ -417,6 +443,19 @@ class OtMpc:
         ret = str(st.get("return_status", ""))
         ok = True if st.get("success") else False if st.get("unified_return_status") == "SOLVER_RET_LIMITED" else None
         return np.asarray(sol["x"]).ravel(), int(st.get("iter_count", 0)), ok, ret
+
+
+def feature_direction(features_w_m: np.ndarray, p_t_w_m: np.ndarray, min_range_m: float = 0.5) -> np.ndarray | None:
+    """u_f (3,): the mean unit vector from the object ``p_t_w_m`` (3,) to the map's features
+    ``features_w_m`` (M, 3), world frame. Its length (0..1) says how much the features lie to one side
+    (about 0.8 for a room textured on one wall, near 0 for a textured floor all around); features within
+    ``min_range_m`` (m) of the object are left out (no direction). None when no feature is left."""
+    d = np.asarray(features_w_m, float).reshape(-1, 3) - np.asarray(p_t_w_m, float)
+    r = np.linalg.norm(d, axis=1)
+    keep = np.isfinite(r) & (r >= min_range_m)
+    if not np.any(keep):
+        return None
+    return np.mean(d[keep] / r[keep, None], axis=0)
 
 
 def _trace_inverse(vech_s: np.ndarray) -> np.ndarray:

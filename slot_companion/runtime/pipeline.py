@@ -58,7 +58,7 @@ from ..geometry import gimbal_rotation, quat_to_euler, quat_to_rot
 from ..localization.state_source import NavState, select_nav_state
 from ..localization.visual_odometry import VoEstimate
 from ..perception.frames import Frame
-from ..planning.ot_mpc import OtMpc, vech
+from ..planning.ot_mpc import OtMpc, feature_direction, vech
 from ..planning.pampc import Pampc
 from ..planning.result import PlanResult, PlanStatus
 from ..planning.sl_mpc import SlMpc
@@ -387,7 +387,7 @@ class Pipeline:
         self._ot_shed = 0
         p_t_pred = self.predictor.horizon(N, dt)
         x0 = np.concatenate([nav.p_w_m, nav.v_w_m_s, vech(self.filter.info_matrix)])
-        res = ot.solve(x0, p_t_pred, t)
+        res = ot.solve(x0, p_t_pred, t, feature_direction(self._features_w_m, p_t_pred[0]))
         status["ot_mpc"] = _plan_status(res)
         if res.usable:
             self._ot_failures = 0
