@@ -84,8 +84,9 @@ def write_table(out_dir: Path, name: str, rows: list[dict], command: str, figure
     out_dir.mkdir(parents=True, exist_ok=True)
     md = [f"# {name}", "", f"Made by `{command}`.", "", MARKDOWN[name](rows), ""]
     if name == "table2":
-        md += ["Failed: the localization declared itself lost for more than 2 s in total, or re-anchored, or the "
-               "flight did not complete (`slot_companion/evaluation/experiments.py`).", ""]  # fmt: skip
+        md += ["Failed: the localization declared itself lost for more than 2 s in total, or re-anchored once it had "
+               "been localized for 1 s without a break, or the flight did not complete "
+               "(`slot_companion/evaluation/experiments.py`).", ""]  # fmt: skip
     for f in figures:
         rel = Path(f).relative_to(out_dir) if Path(f).is_relative_to(out_dir) else Path(f)
         md.append(f"![{rel.stem}]({rel.as_posix()})")
