@@ -105,14 +105,14 @@ def detect_corners(
 
 
 def _min_eigenvalue_at(gray: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """cv2.cornerMinEigenVal(gray, 5, 3) at integer pixels, computed on small patches only."""
+    """cv2.cornerMinEigenVal(gray, 5, 3) at integer pixels, computed once on the corners' bounding box
+    (padded by r >= the 3 px the block and the Sobel kernel reach, so the values are the whole image's; one
+    call: a call per corner took 7.0 ms for 300 corners here, against 3.6 ms for the whole image)."""
     r = _BLOCK // 2 + 2
     padded = cv2.copyMakeBorder(gray, r, r, r, r, cv2.BORDER_REFLECT_101)
-    out = np.empty(len(u), np.float32)
-    for i, (uu, vv) in enumerate(zip(u, v)):
-        patch = padded[vv : vv + 2 * r + 1, uu : uu + 2 * r + 1]
-        out[i] = cv2.cornerMinEigenVal(patch, _BLOCK, 3)[r, r]
-    return out
+    u0, v0 = int(u.min()), int(v.min())
+    box = padded[v0 : int(v.max()) + 2 * r + 1, u0 : int(u.max()) + 2 * r + 1]
+    return cv2.cornerMinEigenVal(box, _BLOCK, 3)[v - v0 + r, u - u0 + r]
 
 
 def extract_features(
