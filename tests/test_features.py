@@ -93,3 +93,17 @@ def test_feature_map_from_a_flight_is_what_the_view_planner_reads():
     run = run_perception(CFG, "textured", 15.0, 2.0, seed=1)
     assert not run.lost.any()
     assert 100 < run.n_map <= CFG.perception.map_max_features
+
+
+def test_the_minimum_eigenvalue_at_corners_is_opencvs_whole_image_value():
+    """Away from the image border (where the whole-image call reflects the gradients, not the image), at any
+    set of pixels, spread or clustered."""
+    import cv2
+
+    from slot_companion.perception.features import _BLOCK, _min_eigenvalue_at
+
+    rng = np.random.default_rng(1)
+    gray = cv2.GaussianBlur((rng.random((120, 160)) * 255).astype(np.uint8), (5, 5), 1.5)
+    full = cv2.cornerMinEigenVal(gray, _BLOCK, 3)
+    for u, v in ((rng.integers(4, 156, 50), rng.integers(4, 116, 50)), (np.array([40, 41]), np.array([30, 30]))):
+        np.testing.assert_allclose(_min_eigenvalue_at(gray, u, v), full[v, u], rtol=1e-5, atol=1e-9)
