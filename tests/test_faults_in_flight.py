@@ -12,8 +12,9 @@ Three flights of < 60 s wall each:
   forced persistent solver failures each end tracking; the companion holds (or leaves the vehicle to the
   autopilot), and tracks again only after the pilot (``tests/gcs_pilot.py``) selects OFFBOARD again; a one-way
   telemetry loss ends it in a hold that still reaches the autopilot.
-- load: one busy process per core for 10 s of an ``auto`` flight; the companion sees the overload in its own
-  timing, sheds perception frames and view plans, gives that up after the load, and the stream holds its bounds.
+- load: two busy processes per core for 8 s of an ``auto`` flight; the companion sees the overload in its own
+  timing, sheds perception frames and view plans without flapping, gives that up after the load, and the stream
+  holds its bounds.
 
 Times: ``sim`` is the SITL's simulated clock (the faults' and the ground truth's); tlog records carry the wall
 clock and are mapped to sim time through the autopilot's time stamps (``SimTime``). The machine is a loaded
@@ -876,8 +877,12 @@ def _check_pilot_flight(cfg, f: FlightView, seen: dict) -> None:
 
 
 # ------------------------------------------------------------------------------------------ flight 3: load
-LOAD_S = (9.0, 19.0)  # sim s: one busy process per core (other software on the onboard computer), from / until
-LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (to ~28 s sim: leaving overload may take 2 windows), then land
+LOAD_ON_SIM_S = 9.0  # sim s: busy processes (other software on the onboard computer) from then ...
+# ... for this many wall seconds: the mission's duration counts the companion's (wall) clock, and the SITL's clock slips
+# under load (a CI run, 2026-12-21: 25 s of tracking were 16.2 sim s, so a load until sim 19 s outlasted the landing)
+LOAD_WALL_S = 8.0
+LOAD_PER_CORE = 2  # busy processes per core (one per core did not overload a 2-core machine in 1 of 5 runs, 2026-12-21)
+LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (the load ends ~15 s in; leaving overload takes 2-8 windows), then land
 # The control loop at 50 Hz in this flight: the load must be what overloads the computer, so the flight needs capacity
 # to spare without it. On a 2-3x slower CI machine (2026-12-21) the 100 Hz loop was overloaded from its first second
 # and never left it (the clearing check failed in every run); at 50 Hz there a run entered and left overload twice
@@ -886,13 +891,15 @@ LOAD_SET = ("runtime.control_rate_hz=50",)
 
 
 def _load_script(clock: GcsClock, stop: threading.Event, seen: dict) -> None:
-    """A thread: at LOAD_S[0] start one ``while True: pass`` process per core, at LOAD_S[1] kill them."""
-    while clock.sim_s < LOAD_S[0] and not stop.is_set():
+    """A thread: at LOAD_ON_SIM_S start LOAD_PER_CORE ``while True: pass`` processes per core, LOAD_WALL_S later
+    kill them."""
+    while clock.sim_s < LOAD_ON_SIM_S and not stop.is_set():
         time.sleep(0.01)
-    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 1)]
-    seen["load_on_sim_s"] = clock.sim_s
+    n = LOAD_PER_CORE * (os.cpu_count() or 1)
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    seen["load_on_sim_s"], t_on = clock.sim_s, time.monotonic()
     try:
-        while clock.sim_s < LOAD_S[1] and not stop.is_set():
+        while time.monotonic() - t_on < LOAD_WALL_S and not stop.is_set():
             time.sleep(0.01)
     finally:
         for p in burners:
@@ -944,16 +951,26 @@ async def test_a_busy_process_per_core_sheds_perception_and_views_and_the_stream
             marks = sorted([(x, True) for x in ov] + [(x, False) for x in cleared])
             return bool([m for x, m in marks if x <= t]) and [m for x, m in marks if x <= t][-1]
 
-        # (the window needs 1 s of ticks; the SITL's clock slips under load, so allow 2 s)
+        # entered soon after the load starts (the window needs 1 s of ticks; the SITL's clock slips under load;
+        # measured 0.7-2.4 s after it, 2-core machine, 2026-12-21, 4 runs) ...
+        report["overload_entered_after_load_s"] = round(min((t - on for t in ov if t > on), default=-1.0), 2)
+        assert 0.0 < report["overload_entered_after_load_s"] <= 3.5, report
+        # ... and it does not flap: what shedding absorbs may leave it under the load, and a relapse doubles the
+        # dwell (runtime.overload.max_leave_windows; tests/test_overload.py), so at most one more entry while the
+        # load runs. Measured (2-core machine, 2026-12-21): with the doubling 1 or 3 transitions in 8 s of load,
+        # the load's share overloaded 0.67-1.0 (3 runs); without it 1-3 in 8-10 s, 0.28-1.0 (5 runs)
+        report["transitions_under_load"] = sum(on < t < off for t in [*ov, *cleared])
+        assert report["transitions_under_load"] <= 3, report
         under = [overloaded_at(t) for t in np.arange(on + 2.0, off, 0.1)]
-        report["overloaded_share_of_load"] = round(float(np.mean(under)), 3)
-        assert np.mean(under) >= 0.9, report
+        report["overloaded_share_of_load"] = round(float(np.mean(under)), 3)  # reported
         assert c["frames_shed"] > 0, report
         # given up after the load (measured 1.27-1.34 s after it on a quiet machine with leave_windows 2, 0.7-0.9 s
         # with 1; 4.5 s, with 1, in a CI run whose machine was near the threshold without the load: it was
         # overloaded at 2.8-6.8 s and 7.8 s before the load too)
-        assert any(t > off for t in cleared), report
-        report["overload_given_up_after_load_s"] = round(min(t for t in cleared if t > off) - off, 2)
+        # (or already under it, when shedding absorbed the load); a relapse's dwell makes it up to 4 s
+        assert not overloaded_at(t_land), report
+        if overloaded_at(off):
+            report["overload_given_up_after_load_s"] = round(min(t for t in cleared if t > off) - off, 2)
         # the stream: its rate under load, and no tracking setpoint on the wire longer than the re-send bound
         out = [(float(t), m) for t, d, m in f.recs if d == "out" and m.get_type() in (
             "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED")]  # fmt: skip

@@ -39,6 +39,34 @@ def test_leaving_needs_leave_windows_of_quiet_ticks():
     assert load_config([]).runtime.overload.leave_windows == 2
 
 
+def _quiet_ticks_to_leave(m: OverloadMonitor) -> int:
+    """From in overload: quiet ticks until it leaves."""
+    assert m.overloaded
+    return next(i + 1 for i in range(10_000) if m.tick(False) is not None)
+
+
+def test_a_relapse_doubles_the_dwell_that_leaves_overload_and_a_long_clear_restores_it():
+    """What shedding alone absorbs: quiet while shed, late once restored. Each re-entry within RELAPSE_WINDOWS
+    windows of leaving doubles the quiet ticks that leave (2, 4, then the cap 6 windows); a long clear brings
+    the dwell back to 2 windows."""
+    from slot_companion.runtime.overload import RELAPSE_WINDOWS
+
+    m = OverloadMonitor(100.0, 1.0, 0.3, 0.1, leave_windows=2, max_leave_windows=6)
+    dwell = []
+    for _ in range(4):
+        _feed(m, 1, 100)  # late again right after leaving: a relapse (the first entry is none)
+        dwell.append(_quiet_ticks_to_leave(m))
+    assert dwell == [200, 400, 600, 600]  # a window to judge + (windows - 1) * 100 + 1 ticks, less the first
+    assert _feed(m, 0, RELAPSE_WINDOWS * 100) == [] and m.leave_windows == 2  # clear long enough
+    _feed(m, 1, 100)  # in at the 30th late tick (a full window 30 % late): 70 late ticks in its own window
+    assert _quiet_ticks_to_leave(m) == 190  # 2 windows again: 90 ticks to bring the window to 10 %, + 100
+    assert load_config([]).runtime.overload.max_leave_windows >= load_config([]).runtime.overload.leave_windows
+    with pytest.raises(ValueError):
+        OverloadMonitor(100.0, 1.0, 0.3, 0.1, leave_windows=3, max_leave_windows=2)
+    with pytest.raises(ConfigError, match="max_leave_windows"):
+        load_config([], ["runtime.overload.leave_windows=9", "runtime.overload.max_leave_windows=8"])
+
+
 def test_each_state_is_judged_on_a_full_window_of_its_own():
     m = OverloadMonitor(100.0, 1.0, 0.3, 0.1)
     _feed(m, 1, 100)  # all late: in

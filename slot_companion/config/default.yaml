@@ -218,6 +218,8 @@ runtime:
                                   # the control ticks lost [chosen: above a quiet 20 s fly here, 8-43 % per second]
     leave_late_fraction: 0.3      # at most this many late in a window leaves it [chosen: hysteresis, below that]
     leave_windows: 2              # ... in every window over this many windows' worth of ticks [chosen: one quiet window under load flickered in a CI run]
+    max_leave_windows: 8          # a relapse (overload again within 10 windows of leaving) doubles that dwell, up to
+                                  # this [chosen: shedding absorbed a busy process per core and the state flapped]
     view_rate_divisor: 4          # overloaded: view planner at view_planner_rate_hz / this [chosen: hand-set]
     ot_mpc_divisor: 2             # overloaded: OT-MPC on every this-th control cycle, its path shifted in between
                                   # (SL-MPC keeps every cycle) [chosen: OT-MPC is half the cycle; its 0.1 s stages

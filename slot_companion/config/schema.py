@@ -291,6 +291,7 @@ class OverloadConfig(_Section):
     enter_late_fraction: Annotated[float, Field(gt=0.0, le=1.0)]
     leave_late_fraction: Annotated[float, Field(ge=0.0, lt=1.0)]
     leave_windows: PosInt
+    max_leave_windows: PosInt
     view_rate_divisor: PosInt
     ot_mpc_divisor: PosInt
     frame_stride: PosInt
@@ -299,6 +300,7 @@ class OverloadConfig(_Section):
     def _check(self) -> OverloadConfig:
         _rule(self.leave_late_fraction < self.enter_late_fraction,
               "leave_late_fraction must be < enter_late_fraction")  # fmt: skip
+        _rule(self.leave_windows <= self.max_leave_windows, "leave_windows must be <= max_leave_windows")
         return self
 
 

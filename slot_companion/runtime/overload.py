@@ -6,7 +6,11 @@ skipped), or the event loop woke the tick more than half a period after its time
 overload, ``leave_windows`` windows' worth of ticks over which every full window had at most
 ``leave_late_fraction`` late leave it (hysteresis and a dwell, so the state does not flicker: what overload
 sheds makes the ticks less late, and a single quiet window under a load that is still there left overload,
-to enter it again 1 s later, in a CI run).
+to enter it again 1 s later, in a CI run). A relapse, overload entered again within ``RELAPSE_WINDOWS``
+windows of leaving it, doubles the dwell that leaves it (up to ``max_leave_windows`` windows), and that long
+clear restores it: under a load that shedding alone absorbs, the ticks are quiet while shed and late again
+once restored, and without the doubling the state flapped every 3-4 s, each re-entry costing a window of
+late ticks (a 2-core machine, 2026-12-21: 2-4 transitions in 8 s of load).
 
 What overload changes is the supervisor's defined degradation (:class:`~.scheduler.ControlLoop` applies
 it): the view planner runs at 1 / ``view_rate_divisor`` of ``runtime.view_planner_rate_hz`` (its views are
@@ -20,6 +24,8 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
+RELAPSE_WINDOWS = 10  # windows: overload entered again this soon after leaving it is a relapse
+
 
 @dataclass(frozen=True)
 class OverloadChange:
@@ -31,17 +37,21 @@ class OverloadChange:
 
 class OverloadMonitor:
     def __init__(self, control_rate_hz: float, window_s: float, enter_late_fraction: float,
-                 leave_late_fraction: float, leave_windows: int = 1) -> None:  # fmt: skip
+                 leave_late_fraction: float, leave_windows: int = 1,
+                 max_leave_windows: int | None = None) -> None:  # fmt: skip
         if not 0.0 <= leave_late_fraction < enter_late_fraction <= 1.0:
             raise ValueError("need 0 <= leave_late_fraction < enter_late_fraction <= 1")
-        if leave_windows < 1:
-            raise ValueError("need leave_windows >= 1")
+        max_leave_windows = leave_windows if max_leave_windows is None else max_leave_windows
+        if not 1 <= leave_windows <= max_leave_windows:
+            raise ValueError("need 1 <= leave_windows <= max_leave_windows")
         self.n = max(1, round(window_s * control_rate_hz))
         self.enter, self.leave = enter_late_fraction, leave_late_fraction
-        self._leave_ticks = (leave_windows - 1) * self.n + 1  # consecutive quiet full windows' ends to leave
+        self.leave_windows = self._base_windows = leave_windows  # the dwell now (windows): doubles on a relapse
+        self._max_windows = max_leave_windows
         self._late: deque[bool] = deque(maxlen=self.n)
         self._count = 0
         self._quiet = 0
+        self._clear_ticks = -1  # ticks since overload was last left (-1: never entered, or clear long enough)
         self.overloaded = False
         self.transitions = 0
 
@@ -49,7 +59,7 @@ class OverloadMonitor:
     def from_config(cls, cfg) -> OverloadMonitor:
         o = cfg.runtime.overload
         return cls(cfg.runtime.control_rate_hz, o.window_s, o.enter_late_fraction, o.leave_late_fraction,
-                   o.leave_windows)  # fmt: skip
+                   o.leave_windows, o.max_leave_windows)  # fmt: skip
 
     @property
     def late_fraction(self) -> float:
@@ -62,13 +72,21 @@ class OverloadMonitor:
             self._count -= self._late[0]
         self._late.append(bool(late))
         self._count += bool(late)
+        if not self.overloaded and self._clear_ticks >= 0:
+            self._clear_ticks += 1
+            if self._clear_ticks >= RELAPSE_WINDOWS * self.n:  # clear long enough: the dwell comes back down
+                self.leave_windows, self._clear_ticks = self._base_windows, -1
         if len(self._late) < self.n:
             return None
         f = self.late_fraction
         self._quiet = self._quiet + 1 if self.overloaded and f <= self.leave else 0
-        if (not self.overloaded and f >= self.enter) or self._quiet >= self._leave_ticks:
+        leave_ticks = (self.leave_windows - 1) * self.n + 1  # consecutive quiet full windows' ends
+        if (not self.overloaded and f >= self.enter) or self._quiet >= leave_ticks:
             self.overloaded = not self.overloaded
             self.transitions += 1
+            if self.overloaded and self._clear_ticks >= 0:  # a relapse
+                self.leave_windows = min(2 * self.leave_windows, self._max_windows)
+            self._clear_ticks = -1 if self.overloaded else 0
             self._late.clear()  # judge the new state on a window of its own
             self._count = self._quiet = 0
             return OverloadChange(self.overloaded, f)
