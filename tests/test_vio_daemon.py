@@ -16,6 +16,7 @@ from test_faults_in_flight import SimTime, ground_truth
 
 from slot_companion.config import load_config
 from slot_companion.evaluation.sitl_mission import fly
+from slot_companion.localization.state_source import COAST_MAX_S
 from slot_companion.runtime.flight_log import read_flight_log
 
 pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
@@ -46,19 +47,34 @@ def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tm
     samples, _ = ground_truth(s["ground_truth_log"])
     gt_t = np.asarray([r["t_s"] for r in samples])
     gt_p = np.asarray([r["pos_w_m"] for r in samples])
-    errs, lost = [], 0
+    modes = s["ground_truth"]["modes"]  # [(sim s, mode)]: the OFFBOARD segment is what the companion flew
+    t_off = next((t for t, m in modes if m == "OFFBOARD"), np.inf)
+    t_end = next((t for t, m in modes if t > t_off and m != "OFFBOARD"), np.inf)
+    errs, lost, coast_errs, coast_max = [], 0, [], 0.0
     for r in cycles:
-        vo = r["status"].get("vo")
+        vo, nav = r["status"].get("vo"), r["status"].get("nav") or {}
         if not vo or r["status"].get("mode") not in ("track", "lost", "search"):  # flown on it (not nav_invalid)
-            continue
-        if vo["lost"]:
-            lost += 1
             continue
         t_rel = r["t_s"] + (vo["t_s"] - r["status"]["t_s"])  # the estimate's time, on the daemon's relative clock
         t_sim = float(sim.of_daemon(t_rel))
         truth = np.array([np.interp(t_sim, gt_t, gt_p[:, k]) for k in range(3)])
-        errs.append(np.linalg.norm(np.asarray(vo["p_w_m"]) - truth))
+        err = float(np.linalg.norm(np.asarray(vo["p_w_m"]) - truth))
+        if not vo["lost"]:
+            errs.append(err)
+            continue
+        lost += 1
+        if nav.get("coasting") and t_off <= t_sim <= t_end:  # flown on while the IMU alone carries it
+            coast_errs.append(err)
+            coast_max = max(coast_max, vo.get("coast_s") or 0.0)
     errs = np.asarray(errs)
+    report["coasting_flown_cycles"] = len(coast_errs)
+    report["coasting_error_max_m"] = round(max(coast_errs, default=0.0), 4)
+    report["coasting_longest_flown_s"] = round(coast_max, 3)
+    assert coast_max <= COAST_MAX_S, report  # never flown on an estimate the IMU has carried longer
+    # ... and what it flew while coasting was as good as the tracked estimate: measured (3 runs, 2026-12-21)
+    # 110-177 coasting cycles flown, error max 0.10-0.18 m, longest coast 0.53-0.73 s (tracked: max 0.13-0.18 m).
+    # A starved run before COAST_MAX_S was flown on a coast of 5 s that ended 11 m off (its std below 0.1 m).
+    assert report["coasting_error_max_m"] < 0.45, report
     # how old the estimate the planners got was (the perception process behind its camera on a slow machine)
     ages = [r["status"]["t_s"] - r["status"]["vo"]["t_s"] for r in cycles
             if (r["status"].get("vo") or {}).get("t_s") is not None]  # fmt: skip

@@ -98,6 +98,10 @@ def test_3s_without_features_bridged_on_the_imu_within_5cm(blank_run):
     i0, i1 = blank_indices(run)
     assert not run.lost[1 : i0 + 1].any() and run.lost[i0 + 1 : i1].all()
     assert i1 - i0 - 1 == 90  # 3 s of 30 Hz frames
+    # the time it has coasted since its last fix (what bounds flying on it: state_source.COAST_MAX_S)
+    # (frame i1 re-anchors, IMU only: the fix is the next frame's)
+    assert (run.coast_s[1 : i0 + 1] == 0.0).all() and (run.coast_s[i1 + 1 :] == 0.0).all()
+    np.testing.assert_allclose(run.coast_s[i0 + 1 : i1 + 1], run.t_s[i0 + 1 : i1 + 1] - run.t_s[i0], atol=1e-9)
     e = run.p_true - run.p_est
     drift = np.linalg.norm(e[i0 : i1 + 1] - e[i0], axis=1).max()
     assert drift <= 0.05, drift  # the bound; measured 23.2 mm (seeds 0-4: 20-49 mm, see vio.md)

@@ -15,7 +15,7 @@ from slot_companion.geometry import (
     quat_to_rot,
     rot_to_quat,
 )
-from slot_companion.localization.state_source import COAST_MAX_STD_M, NavState, select_nav_state
+from slot_companion.localization.state_source import COAST_MAX_S, COAST_MAX_STD_M, NavState, select_nav_state
 from slot_companion.localization.visual_odometry import VoEstimate
 from slot_companion.mavlink.vision_messages import (
     from_upper_triangle,
@@ -162,12 +162,13 @@ def test_vision_position_estimate_round_trip():
         vision_position_estimate_message(0, np.array([np.nan, 0, 0]), R_w_b, cov)
 
 
-def _vo(lost=False, t_s=1.0, v=(0.2, 0.0, 0.0), inertial=False, pos_var=1e-4):
+def _vo(lost=False, t_s=1.0, v=(0.2, 0.0, 0.0), inertial=False, pos_var=1e-4, coast_s=0.0):
     R_w_c = euler_to_rot(0, 0, 0.3) @ gimbal_rotation([0.6], ["tilt"])
     return VoEstimate(
         t_s=t_s, p_w_m=np.array([1.0, 1.0, 1.5]), R_w_c=R_w_c, v_w_m_s=None if v is None else np.array(v),
         cov_6=np.diag([pos_var] * 3 + [1e-4] * 3), cov_v=1e-3 * np.eye(3), n_inliers=120, n_tracked=150,
         lost=lost, reset_counter=2, keyframe_id=4, quality_pct=75, points_w_m=np.zeros((0, 3)), inertial=inertial,
+        coast_s=coast_s,
     )  # fmt: skip
 
 
@@ -198,6 +199,9 @@ def test_state_source_selection():
     assert not select_nav_state("vision", 1.1, ap, _vo(lost=True, inertial=True,
                                                       pos_var=(1.1 * COAST_MAX_STD_M) ** 2)).valid  # fmt: skip
     assert not select_nav_state("vision", 1.1, ap, _vo(lost=True, inertial=True, pos_var=math.nan)).valid
+    # ... and for at most COAST_MAX_S, however small the covariance says its error is
+    assert select_nav_state("vision", 1.1, ap, _vo(lost=True, inertial=True, coast_s=0.9 * COAST_MAX_S)).coasting
+    assert not select_nav_state("vision", 1.1, ap, _vo(lost=True, inertial=True, coast_s=1.1 * COAST_MAX_S)).valid
     assert not select_nav_state("vision", 1.1, ap, _vo(inertial=True)).coasting  # tracked: not coasting
     assert not select_nav_state("vision", 1.1, ap, None).valid
     assert not select_nav_state("vision", 3.0, ap, _vo()).valid

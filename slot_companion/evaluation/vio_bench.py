@@ -50,6 +50,7 @@ class VioRun:
     frame_imu_s: np.ndarray  # (N,) VIO time of the IMU samples since the previous frame (s)
     imu_s: np.ndarray  # (M,) VIO time per IMU sample (s)
     vio: VisualInertialOdometry
+    coast_s: np.ndarray  # (N,) s carried by the IMU alone since the last vision fix
 
 
 def fly_orbit(
@@ -82,7 +83,7 @@ def fly_orbit(
     n_imu = int(round((hover_s + duration_s) / dt_imu))
     n_frames = 0  # frame j is taken at the first IMU sample at or after j / rate_hz (mean rate = rate_hz)
     rng_blank = np.random.default_rng(seed + 2)
-    keys = ("t", "p", "R", "v", "pe", "Re", "ve", "P", "bg", "ba", "bge", "bae", "lost", "rc", "fs", "fis")
+    keys = ("t", "p", "R", "v", "pe", "Re", "ve", "P", "bg", "ba", "bge", "bae", "lost", "rc", "fs", "fis", "cs")
     out = {k: [] for k in keys}
     imu_s = []
     imu_since_frame = 0.0
@@ -130,11 +131,11 @@ def fly_orbit(
                          ("Re", est.R_w_b), ("ve", est.v_w_m_s), ("P", est.cov_15),
                          ("bg", veh.imu.gyro_bias_rad_s), ("ba", veh.imu.accel_bias_m_s2), ("bge", est.gyro_bias_rad_s),
                          ("bae", est.accel_bias_m_s2), ("lost", est.lost),
-                         ("rc", est.reset_counter), ("fs", dt), ("fis", fis)):  # fmt: skip
+                         ("rc", est.reset_counter), ("fs", dt), ("fis", fis), ("cs", est.coast_s)):  # fmt: skip
             out[key].append(val)
     a = {k: np.asarray(v) for k, v in out.items()}
     return VioRun(a["t"], a["p"], a["R"], a["v"], a["pe"], a["Re"], a["ve"], a["P"], a["bg"], a["ba"], a["bge"],
-                  a["bae"], a["lost"], a["rc"], a["fs"], a["fis"], np.asarray(imu_s), vio)  # fmt: skip
+                  a["bae"], a["lost"], a["rc"], a["fs"], a["fis"], np.asarray(imu_s), vio, a["cs"])  # fmt: skip
 
 
 def vio(config: Config, rng: np.random.Generator) -> dict:

@@ -13,8 +13,11 @@
 estimate younger than ``max_age_s``; with ``autopilot``, an autopilot state older than
 ``max_age_s``. A visual-inertial estimate (``VoEstimate.inertial``) that is lost to vision but
 coasting on the IMU stays valid while its position standard deviation is at most
-``COAST_MAX_STD_M`` (``NavState.coasting``): the IMU bridges a few feature-poor frames, as the
-paper's Dynamic-VINS does, instead of a failsafe at the first frame without features. The
+``COAST_MAX_STD_M`` and for at most ``COAST_MAX_S`` since its last vision fix (``NavState.coasting``):
+the IMU bridges a few feature-poor frames, as the paper's Dynamic-VINS does, instead of a failsafe at
+the first frame without features. The time bound does not trust the covariance alone: it is only as
+good as the filter's model, and in a daemon flight on a starved machine a VIO coasted 5 s, 11 m off,
+with its position std still below 0.1 m. The
 supervisor turns an invalid state into its failsafe; this module never hides it behind a silent
 fallback.
 """
@@ -28,6 +31,9 @@ import numpy as np
 #: m, largest position standard deviation of a VIO estimate coasting on the IMU that is still flown on: a third
 #: of OT-MPC's distance band (d_min 1.5 to d_max 1.8 m), so that 1 sigma of drift stays well inside it [chosen]
 COAST_MAX_STD_M = 0.1
+#: s, longest a VIO estimate lost to vision is flown on: twice the longest coast measured in 4 daemon flights on
+#: ``ellipse`` (0.43-0.80 s, one of them beside a busy process per core; 2026-12-21) [chosen]
+COAST_MAX_S = 1.6
 
 
 @dataclass(frozen=True)
@@ -40,7 +46,7 @@ class NavState:
     q_wb: np.ndarray
     source: str = "autopilot"
     valid: bool = True
-    coasting: bool = False  # a VIO estimate lost to vision, carried by the IMU (valid within COAST_MAX_STD_M)
+    coasting: bool = False  # a VIO estimate lost to vision, carried by the IMU (valid within COAST_MAX_STD_M, _S)
 
 
 def select_nav_state(
@@ -62,6 +68,6 @@ def select_nav_state(
     cov_p = np.asarray(vo.cov_6, float)[:3, :3]
     coasting = bool(vo.lost and vo.inertial and np.all(np.isfinite(cov_p)))
     if coasting:
-        coasting = float(np.max(np.linalg.eigvalsh(cov_p))) <= COAST_MAX_STD_M**2
+        coasting = float(np.max(np.linalg.eigvalsh(cov_p))) <= COAST_MAX_STD_M**2 and 0.0 <= vo.coast_s <= COAST_MAX_S
     ok = (not vo.lost or coasting) and 0.0 <= age <= max_age_s and bool(np.all(np.isfinite(p)))
     return NavState(t_s, np.asarray(p, float), np.asarray(v, float), autopilot.q_wb, "vision", ok, coasting and ok)

@@ -121,7 +121,8 @@ class VioEstimate:
     ``lost`` no accepted vision measurement at the last frame (IMU only); ``reset_counter``
     re-anchors after a loss; ``n_inliers`` PnP inliers of the last frame; ``keyframe_id``;
     ``quality_pct`` 0..100 (0 when lost); ``landmarks_w_m`` inlier landmarks of the last
-    frame in the world (m).
+    frame in the world (m); ``coast_s`` s the IMU alone has carried the estimate since the last accepted
+    vision measurement (or the initialization; 0 when not lost).
     """
 
     t_s: float
@@ -137,6 +138,7 @@ class VioEstimate:
     keyframe_id: int
     quality_pct: int
     landmarks_w_m: np.ndarray = field(repr=False)
+    coast_s: float = 0.0
 
     @property
     def R_w_b(self) -> np.ndarray:
@@ -177,6 +179,7 @@ class VisualInertialOdometry:
         self._anchored = False  # a keyframe clone exists
         self._n_anchors = 0  # keyframes cloned since initialization
         self._t_frame = -math.inf
+        self._t_fix = -math.inf  # time of the last accepted vision measurement, or of the initialization (s)
         self._t_imu = -math.inf  # time of the last IMU sample fed (s)
         self._n_inl = 0
         self._landmarks_w = np.zeros((0, 3))
@@ -192,7 +195,7 @@ class VisualInertialOdometry:
     ) -> None:  # fmt: skip
         """Set the state explicitly (e.g. in the air); ``cov_15`` defaults to the ``init_*`` stds."""
         prm = self.params
-        self._t = self._t_imu = float(t_s)
+        self._t = self._t_imu = self._t_fix = float(t_s)
         self._p = np.asarray(p_w_m, float).reshape(3).copy()
         self._v = np.asarray(v_w_m_s, float).reshape(3).copy()
         self._R = quat_to_rot(np.asarray(q_wb, float))
@@ -231,6 +234,7 @@ class VisualInertialOdometry:
             gyro_bias_rad_s=self._bg.copy(), accel_bias_m_s2=self._ba.copy(), cov_15=P, lost=lost,
             reset_counter=self.reset_counter, n_inliers=0 if lost else self._n_inl,
             keyframe_id=self.front.keyframe_id, quality_pct=q, landmarks_w_m=self._landmarks_w,
+            coast_s=max(0.0, self._t - self._t_fix) if lost else 0.0,
         )  # fmt: skip
 
     # ------------------------------------------------------------------------------ IMU
@@ -375,6 +379,8 @@ class VisualInertialOdometry:
         if not self.front.has_keyframe:
             self._anchored = False
         self._lost = not accepted
+        if accepted:
+            self._t_fix = max(self._t_fix, frame.t_s)
         self._n_inl = res.n_inliers if accepted else 0
         R_wc = self._R @ R_b_c
         self._landmarks_w = res.landmarks_c_m @ R_wc.T + self._p if accepted else np.zeros((0, 3))

@@ -58,7 +58,7 @@ class VoEstimate:
     ``quality_pct`` 0..100 (0 when lost, 100 at 2 x ``keyframe_min_tracked`` inliers);
     ``lost`` no pose from vision this frame; ``points_w_m`` inlier landmarks in the world (m);
     ``inertial`` the pose is carried by the IMU through frames without vision (the VIO's): while lost it
-    is still an estimate, with the covariance of its coasting.
+    is still an estimate, with the covariance of its coasting, ``coast_s`` s after its last vision fix.
     """
 
     t_s: float
@@ -75,6 +75,7 @@ class VoEstimate:
     quality_pct: int
     points_w_m: np.ndarray = field(repr=False)
     inertial: bool = False
+    coast_s: float = 0.0
 
     @property
     def q_wc(self) -> np.ndarray:

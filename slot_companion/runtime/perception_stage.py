@@ -179,7 +179,7 @@ def vio_as_vo(est: VioEstimate, R_b_c: np.ndarray) -> VoEstimate:
         v_w_m_s=np.asarray(est.v_w_m_s, float), cov_6=P[np.ix_(idx, idx)], cov_v=P[3:6, 3:6],
         n_inliers=int(est.n_inliers), n_tracked=int(est.n_inliers), lost=bool(est.lost),
         reset_counter=int(est.reset_counter), keyframe_id=int(est.keyframe_id), quality_pct=int(est.quality_pct),
-        points_w_m=np.asarray(est.landmarks_w_m, float).reshape(-1, 3), inertial=True,
+        points_w_m=np.asarray(est.landmarks_w_m, float).reshape(-1, 3), inertial=True, coast_s=float(est.coast_s),
     )  # fmt: skip
 
 

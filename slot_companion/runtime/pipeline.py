@@ -221,7 +221,7 @@ class Pipeline:
         iterations, message; OT-MPC also distance_m, fallback), ``view_planner`` (feasible, samples,
         min_trace, features, elapsed_ms) and ``view_planned`` (this cycle), ``setpoint_clipped``,
         ``object`` (seen, lost, time_since_update_s, p_w_m, tr_p_m2, p_pred_w_m, v_w_m_s), ``vo`` (t_s,
-        lost, quality_pct, n_inliers, p_w_m, pos_std_m, reset_counter), ``feature_map_size``,
+        lost, quality_pct, n_inliers, p_w_m, pos_std_m, reset_counter, coast_s), ``feature_map_size``,
         ``supervisor`` (:class:`~.supervisor.SupervisorCounts`), ``counts`` (cycles, frames,
         detections, accepted, rejected, invalid_states, perception_errors, ot_failures, view_plans,
         view_infeasible, clock_backwards).
@@ -552,7 +552,7 @@ class Pipeline:
             "t_s": _f(vo.t_s), "lost": bool(vo.lost), "quality_pct": int(vo.quality_pct),
             "n_inliers": int(vo.n_inliers),
             "p_w_m": _lst(vo.p_w_m), "pos_std_m": _f(math.sqrt(max(np.linalg.eigvalsh(vo.cov_6[:3, :3])[-1], 0.0))),
-            "reset_counter": int(vo.reset_counter),
+            "reset_counter": int(vo.reset_counter), "coast_s": _f(vo.coast_s),
         }  # fmt: skip
         status["feature_map_size"] = len(self._features_w_m)
         status["supervisor"] = self.supervisor.counts.as_dict()
