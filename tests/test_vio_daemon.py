@@ -73,7 +73,7 @@ def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tm
     assert coast_max <= COAST_MAX_S, report  # never flown on an estimate the IMU has carried longer
     # ... and what it flew while coasting was as good as the tracked estimate: measured (3 runs, 2026-12-21)
     # 110-177 coasting cycles flown, error max 0.10-0.18 m, longest coast 0.53-0.73 s (tracked: max 0.13-0.18 m).
-    # A starved run before COAST_MAX_S was flown on a coast of 5 s that ended 11 m off (its std below 0.1 m).
+    # A starved run before COAST_MAX_S was flown on a coast of 5 s whose position ran 11 m (its std below 0.1 m).
     assert report["coasting_error_max_m"] < 0.45, report
     # how old the estimate the planners got was (the perception process behind its camera on a slow machine)
     ages = [r["status"]["t_s"] - r["status"]["vo"]["t_s"] for r in cycles

@@ -16,7 +16,7 @@ coasting on the IMU stays valid while its position standard deviation is at most
 ``COAST_MAX_STD_M`` and for at most ``COAST_MAX_S`` since its last vision fix (``NavState.coasting``):
 the IMU bridges a few feature-poor frames, as the paper's Dynamic-VINS does, instead of a failsafe at
 the first frame without features. The time bound does not trust the covariance alone: it is only as
-good as the filter's model, and in a daemon flight on a starved machine a VIO coasted 5 s, 11 m off,
+good as the filter's model, and in a daemon flight on a starved machine a VIO coasted 5 s, its position running 11 m,
 with its position std still below 0.1 m. The
 supervisor turns an invalid state into its failsafe; this module never hides it behind a silent
 fallback.
