@@ -169,8 +169,12 @@ class ControlLoop:
             return
         snap = payload
         if self.frame_clock == "autopilot":
-            t = autopilot_time_to_local(self.link, snap.t_s, self.clock(), max_early_s=1.0)
-            vo = None if snap.vo is None else dataclasses.replace(snap.vo, t_s=t)
+            now = self.clock()
+            t = autopilot_time_to_local(self.link, snap.t_s, now, max_early_s=1.0)
+            # the estimate keeps its own offset from the frame: a VIO started from a state newer than its first
+            # frame is at the state's time (labelled with the frame's, it was predicted 0.3-0.5 s too far: up to
+            # 0.46 m off in a take-off climb, flown on had it started in flight)
+            vo = None if snap.vo is None else dataclasses.replace(snap.vo, t_s=min(now, t + snap.vo.t_s - snap.t_s))
             snap = dataclasses.replace(snap, t_s=t, vo=vo, info={**snap.info, "t_s": t, "t_camera_s": snap.t_s})
         c.perceive_ms.append(snap.process_s * 1e3)
         if len(self.snapshots) == self.snapshots.maxlen:
