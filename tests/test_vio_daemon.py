@@ -103,7 +103,10 @@ def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tm
     # estimate at most 0.31 s old
     if result.status == "failsafe":
         assert "navigation state invalid" in result.reason, (result.reason, report)
-        assert report["vo_age_max_s"] > cfg.failsafe.state_timeout_s, report  # the failsafe names what went stale
+        # the failsafe names what made the state invalid: an estimate gone stale, or a coast past COAST_MAX_S
+        report["coast_max_s"] = round(max(((r["status"].get("vo") or {}).get("coast_s") or 0.0 for r in cycles),
+                                          default=0.0), 3)  # fmt: skip
+        assert report["vo_age_max_s"] > cfg.failsafe.state_timeout_s or report["coast_max_s"] > COAST_MAX_S, report
         gt = s["ground_truth"]
         assert gt["final"]["armed"] is False and gt["final"]["landed_state"] == 1, report  # held, landed, disarmed
         warnings.warn(f"VIO flight ended in the failsafe on this machine (estimate {report['vo_age_max_s']} s old): "
