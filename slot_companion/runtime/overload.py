@@ -10,7 +10,7 @@ to enter it again 1 s later, in a CI run). A relapse, overload entered again wit
 windows of leaving it, doubles the dwell that leaves it (up to ``max_leave_windows`` windows), and that long
 clear restores it: under a load that shedding alone absorbs, the ticks are quiet while shed and late again
 once restored, and without the doubling the state flapped every 3-4 s, each re-entry costing a window of
-late ticks (a 2-core machine, 2026-12-21: 2-4 transitions in 8 s of load).
+late ticks (a 2-core machine, 2026-12-21: 1-3 transitions in 8-10 s of load, 5 runs).
 
 What overload changes is the supervisor's defined degradation (:class:`~.scheduler.ControlLoop` applies
 it): the view planner runs at 1 / ``view_rate_divisor`` of ``runtime.view_planner_rate_hz`` (its views are
