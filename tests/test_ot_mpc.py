@@ -143,6 +143,40 @@ def test_codegen_falls_back_when_compilation_fails(monkeypatch, tmp_path):
     assert mpc.solve(_state(), _static(mpc), 0.0).status is PlanStatus.OK
 
 
+def test_codegen_skips_a_function_too_large_to_compile_quickly(monkeypatch, tmp_path):
+    import slot_companion.planning.codegen as codegen
+
+    monkeypatch.setattr(codegen, "MAX_INSTRUCTIONS", 1000)
+    monkeypatch.setenv("SLOT_COMPANION_CACHE", str(tmp_path))
+    mpc = OtMpc(load_config(overrides=["ot_mpc.codegen=true"]))
+    assert not mpc.codegen_used and "too large to compile" in mpc.codegen_message
+    assert not list(tmp_path.iterdir())  # nothing compiled
+    assert mpc.solve(_state(), _static(mpc), 0.0).status is PlanStatus.OK
+
+
+def test_the_weights_and_the_sensor_model_are_parameters_not_built_into_the_compiled_function():
+    """One compiled linearisation serves naive chasing (w_p = 0), other weights and another sensor model."""
+    base = OtMpc(load_config(overrides=["ot_mpc.codegen=false"]))._lin.serialize()
+    for change in ("ot_mpc.w_p=0", "ot_mpc.w_v=[1,2,3]", "ot_mpc.w_u=[0.2,0.2,0.3]", "ot_mpc.slack_weight=10",
+                   "ot_mpc.w_features=0.5", "sensor_model.e_beta=0.001", "object_estimator.process_noise_m2_s=0.02",
+                   "ot_mpc.d_min_m=1.2"):  # fmt: skip
+        assert OtMpc(load_config(overrides=["ot_mpc.codegen=false", change]))._lin.serialize() == base, change
+
+
+def test_compiled_and_uncompiled_plans_agree(mpc):
+    """The default (compiled where a C compiler is found) plans what the CasADi function itself plans."""
+    ref = OtMpc(load_config(overrides=["ot_mpc.codegen=false"]))
+    assert mpc.codegen_used == (mpc.codegen_message.startswith("compiled")) and not ref.codegen_used
+    mpc.reset()
+    x0 = _state(v_b=(0.3, -0.2, 0.1))
+    for i, p_t in enumerate([(0.0, 0.0, 0.0), (0.1, 0.05, 0.0), (0.2, 0.1, 0.0)]):
+        a, b = mpc.solve(x0, _static(mpc, p_t), 0.01 * i), ref.solve(x0, _static(ref, p_t), 0.01 * i)
+        assert a.status is b.status is PlanStatus.OK
+        np.testing.assert_allclose(a.x_pred, b.x_pred, rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(a.u_pred, b.u_pred, atol=1e-7)
+    mpc.reset()
+
+
 def test_below_the_altitude_band_it_still_plans_a_climb():
     """Take-off: the vehicle starts under z_min; the soft band gives a usable climbing plan, not FAILED."""
     mpc = OtMpc(load_config())

@@ -7,6 +7,7 @@ from sitl.airframe import load_airframe
 from sitl.vehicle import SimVehicle
 from slot_companion.config import load_config
 from slot_companion.geometry import euler_to_quat, quat_to_euler, quat_to_rot
+from slot_companion.planning.pampc import Pampc
 from slot_companion.planning.result import PlanStatus
 from slot_companion.planning.sl_mpc import SlMpc, attitude_from_thrust_axis
 
@@ -56,6 +57,20 @@ def test_build_and_one_solve(over):
     _check_outputs(mpc, res)
     # the first step moves toward the reference: thrust tilts the vehicle toward +x, +y
     assert res.x_pred[-1, 0] > 0.0 and res.x_pred[-1, 1] > 0.0
+
+
+@pytest.mark.parametrize("cls", [SlMpc, Pampc], ids=["sl_mpc", "pampc"])
+def test_compiled_and_uncompiled_plans_agree(cls):
+    """The default (compiled where a C compiler is found) plans what the CasADi function itself plans."""
+    mpc, ref = cls(load_config()), cls(load_config(overrides=["sl_mpc.codegen=false"]))
+    assert mpc.ocp.codegen_used == mpc.ocp.codegen_message.startswith("compiled") and not ref.ocp.codegen_used
+    x = mpc.model.hover_state(np.array([0.0, 0.0, 1.5]), 0.0, np.full(1, 0.3))
+    path, target = np.tile([0.5, 0.2, 1.5], (mpc.N + 1, 1)), (_view(0.3, -0.5) if cls is SlMpc else [2.0, 0.5, 0.1])
+    for i in range(3):
+        args = (np.tile(target, (mpc.N, 1)),) if cls is SlMpc else (np.asarray(target),)
+        a, b = mpc.solve(0.01 * i, x, path, *args), ref.solve(0.01 * i, x, path, *args)
+        assert a.status is b.status is PlanStatus.OK
+        np.testing.assert_allclose(a.u_pred, b.u_pred, rtol=1e-7, atol=1e-7)
 
 
 def test_nan_state_and_bad_reference_fail_cleanly(mpc1):

@@ -84,7 +84,7 @@ ot_mpc:                           # OCP (11)
   integrator_substeps: 2          # RK4 substeps per dt, at least; raised at build so that 2 q |S| h <= 1 ((7) gets stiff with white 30 Hz frames) [chosen: stability]
   mode: rti                       # rti = one SQP iteration per cycle [paper]; converge = iterate to convergence
   max_iter: 100                   # SQP iterations in converge mode [chosen: hand-set]
-  codegen: false                  # compile the OCP linearisation to C once (20-40 s, cached on disk by a hash; falls back if no compiler) [chosen: off; uncompiled meets the 2 ms median target]
+  codegen: true                   # compile the OCP linearisation to C once (gcc -O1, ~15 s at the first start, cached on disk by a hash of its structure: the weights and the sensor model are parameters; falls back if no compiler) [chosen: 0.9 -> 0.13 ms per linearisation, docs/results/realtime.md]
 
 view_planner:                     # COFEE information (12)-(14) and time-based RRT (15)
   # w_t [chosen: the object at ~2 m outweighs ~120 features at 2.5 m; the paper: "rather large"; measured here: with 10
@@ -120,7 +120,7 @@ sl_mpc:                           # whole-body NMPC (16)-(20)
   qp_solver: daqp                 # QP solver of the condensed Gauss-Newton SQP step: daqp (dual active set) | qpoases (the paper's) | qrqp [chosen: see above]
   mode: rti                       # rti = one SQP step per cycle [paper] | converge (full Gauss-Newton steps); also PAMPC's
   max_iter: 30                    # SQP iterations in converge mode [chosen: hand-set]
-  codegen: false                  # compile the QP data function to C (gcc, ~10 s once, cached; ~15 % faster); also PAMPC's [chosen: off, the gain is small, measured here]
+  codegen: true                   # compile the QP data function to C (gcc -O1, ~15 s at the first start, cached by a hash; falls back if no compiler); also PAMPC's [chosen: SL-MPC median 2.6 -> 1.6 ms, docs/results/realtime.md]
 
 pampc:                            # PAMPC baseline (Falanga et al. 2018; uzh-rpg/rpg_mpc weights); bounds, mode, lookahead from sl_mpc
   horizon_steps: 10               # N; with dt 0.2 s, rpg_mpc's 2 s horizon (rpg_mpc: 20 x 0.1 s, here 4x the solve time) [chosen: that reason]

@@ -25,6 +25,7 @@ import numpy as np
 from ..mavlink.link import LinkError
 from ..runtime.flight_log import read_flight_log
 from ..runtime.mission import Mission, MissionResult
+from ..runtime.pipeline import Pipeline
 from ..runtime.service import serve
 from ..timing import timing_summary
 
@@ -208,12 +209,14 @@ def fly(
     mission = Mission(duration_s=duration_s)
     sitl_duration = duration_s + mission.takeoff_timeout_s + mission.land_timeout_s + 30.0
     t0 = time.monotonic()
+    # built before the SITL starts, whose world runs from its start: a first run compiles the planners (~30 s)
+    pipeline = Pipeline(config, np.random.default_rng(0 if seed is None else seed))
     proc = start_sitl(scenario, mav_port, cam_port, gt_path, sitl_duration, seed, err_path, faults=faults)
     try:
         result, log_path = asyncio.run(serve(
             config, url=f"udpin:127.0.0.1:{mav_port}", camera_url=f"sitl://127.0.0.1:{cam_port}",
             mission=mission, log_dir=str(out_dir), seed=0 if seed is None else seed, start_mode="auto",
-            on_status=on_status,
+            on_status=on_status, pipeline=pipeline,
         ))  # fmt: skip
         if on_status is not None:
             on_status(None)  # end the live line

@@ -39,7 +39,9 @@ negative rank-1 part -grad g grad g^T / g^2), warm-started from the previous con
 time since the previous call and rolled out from the current state; ``mode: converge`` iterates the
 same SQP with line search to convergence (``max_iter``), for reference. ``codegen: true`` compiles
 the linearisation to C once (cached on disk, keyed by a hash of the function) and falls back to the
-uncompiled function when no compiler is present or compilation fails.
+uncompiled function when no compiler is present or compilation fails. The weights, the sensor model, q,
+the information rate and the state scaling are a parameter of the functions (``_p_const``), not built in,
+so that one compiled file serves every tuning of them.
 """
 
 from __future__ import annotations
@@ -94,7 +96,7 @@ def _sym_vech(S) -> ca.SX:
     return ca.vertcat(*[S[i, j] for i, j in _VECH])
 
 
-def _sym_fim(rel, e_rho: float, e_beta: float) -> ca.SX:
+def _sym_fim(rel, e_rho, e_beta) -> ca.SX:
     """M of (3) (m^-2) for relative position rel = p_T - p_C in the world frame (rotation invariant)."""
     r = ca.sqrt(ca.dot(rel, rel) + _MIN_RANGE_M**2)
     b = rel / r
@@ -109,7 +111,7 @@ def _sym_det_and_adj_trace(S) -> tuple[ca.SX, ca.SX]:
     return det, minors
 
 
-def _phi_and_convex_hessian(objective: str, s_vars: ca.SX, info_scale: float) -> tuple[ca.SX, ca.SX]:
+def _phi_and_convex_hessian(objective: str, s_vars: ca.SX, info_scale) -> tuple[ca.SX, ca.SX]:
     """phi(S) of the selected objective and a positive semidefinite Hessian of it w.r.t. ``s_vars``.
 
     ``s_vars`` are the scaled entries vech(S) / info_scale.
@@ -156,6 +158,11 @@ class OtMpc:
         d_mid = 0.5 * (c.d_min_m + c.d_max_m)
         # typical steady-state lateral information sqrt(rate / (d e_beta q)), used to scale vech(S)
         self.info_scale = float(np.sqrt(rate_hz / (d_mid * e_beta * q)))
+        # the numbers the OCP's functions take as a parameter (not built in), so that a compiled linearisation
+        # serves every tuning of them (naive chasing's w_p = 0, the sensor model, the weights)
+        self._p_const = np.concatenate([
+            [q, rate_hz, e_rho, e_beta, self.info_scale, c.w_p, c.slack_weight, c.w_features], c.w_v, c.w_u,
+        ]).astype(float)  # fmt: skip
         t0 = time.perf_counter()
         self._build(e_rho, e_beta, q, rate_hz)
         self.build_s = time.perf_counter() - t0
@@ -164,19 +171,24 @@ class OtMpc:
 
     # ------------------------------------------------------------------ build
     def _build(self, e_rho: float, e_beta: float, q: float, rate_hz: float) -> None:
+        """The OCP's functions. Built in as numbers: only the structure (N, dt, substeps, objective); the rest
+        (``_p_const``: the weights, the sensor model, q, the information rate, the state scaling) is the parameter C."""
         c, N, dt = self.cfg, self.n, self.dt_s
-        sc = self.info_scale
-        scale = np.concatenate([np.ones(6), np.full(6, sc)])  # physical = scale * scaled
+        scale = np.concatenate([np.ones(6), np.full(6, self.info_scale)])  # physical = scale * scaled
         self._scale = scale
+        C = ca.SX.sym("c", self._p_const.size)
+        q_s, rate_s, e_rho_s, e_beta_s, sc = C[0], C[1], C[2], C[3], C[4]
+        w_p_s, w_s, w_f_s = C[5], C[6], C[7]
+        w_v_s, w_u_s = C[8:11], C[11:14]
 
         # continuous dynamics in scaled state
         xs = ca.SX.sym("x", NX)
         u = ca.SX.sym("u", NU)
         pt = ca.SX.sym("pt", 3)
         S = _sym_unvech(xs[6:] * sc)
-        Sdot = -q * (S @ S) + rate_hz * _sym_fim(pt - xs[:3], e_rho, e_beta)
+        Sdot = -q_s * (S @ S) + rate_s * _sym_fim(pt - xs[:3], e_rho_s, e_beta_s)
         xdot = ca.vertcat(xs[3:6], u, _sym_vech(Sdot) / sc)
-        f = ca.Function("f", [xs, u, pt], [xdot])
+        f = ca.Function("f", [xs, u, pt, C], [xdot])
 
         # RK4 over one shooting interval, p_T linear between p_T,k* and p_T,k+1*
         pa, pb = ca.SX.sym("pa", 3), ca.SX.sym("pb", 3)
@@ -195,21 +207,19 @@ class OtMpc:
             p0 = pa + s0 * (pb - pa)
             p1 = pa + s1 * (pb - pa)
             ph = 0.5 * (p0 + p1)
-            k1 = f(xk, u, p0)
-            k2 = f(xk + h / 2 * k1, u, ph)
-            k3 = f(xk + h / 2 * k2, u, ph)
-            k4 = f(xk + h * k3, u, p1)
+            k1 = f(xk, u, p0, C)
+            k2 = f(xk + h / 2 * k1, u, ph, C)
+            k3 = f(xk + h / 2 * k2, u, ph, C)
+            k4 = f(xk + h * k3, u, p1, C)
             xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        F = ca.Function("F", [xs, u, pa, pb], [xk])
+        F = ca.Function("F", [xs, u, pa, pb, C], [xk])
         self._rollout = F.mapaccum("rollout", N)
+        self._p_const_rows = np.tile(self._p_const[:, None], (1, N))
 
         # objective pieces
         s_vars = ca.SX.sym("s", 6)
         phi, phi_hess = _phi_and_convex_hessian(c.objective, s_vars, sc)
-        phi_f = ca.Function("phi", [s_vars], [phi, phi_hess])
-        W_v = np.diag(c.w_v)
-        W_u = np.diag(c.w_u)
-        w_s = c.slack_weight
+        phi_f = ca.Function("phi", [s_vars, C], [phi, phi_hess])
 
         # Decision variables, stage-ordered for HPIPM's structure: [x0, u0, x1, u1, ..., x_N] with
         # u_k = [a_k (3), sd_{k+1}, sz_{k+1}] (>= 0: slacks of the distance (m^2) and altitude (m) bands
@@ -236,16 +246,16 @@ class OtMpc:
             else:
                 lbw += [-inf, -inf, -inf, *(-vmax)] + [-inf] * 6
                 ubw += [inf, inf, inf, *vmax] + [inf] * 6
-            phi_k, hphi_k = phi_f(X[k][6:])
-            J += self.w_p * phi_k + X[k][3:6].T @ W_v @ X[k][3:6]
+            phi_k, hphi_k = phi_f(X[k][6:], C)
+            J += w_p_s * phi_k + ca.dot(w_v_s, X[k][3:6] ** 2)
             hx = ca.SX(NX, NX)  # structurally sparse
-            hx[3:6, 3:6] = ca.diag(2 * np.array(c.w_v))
-            hx[6:, 6:] = self.w_p * hphi_k
-            if k > 0 and self.w_f > 0:
+            hx[3:6, 3:6] = ca.diag(2 * w_v_s)
+            hx[6:, 6:] = w_p_s * hphi_k
+            if k > 0:  # also with w_f = 0 (a parameter): one function for every w_f
                 e = P_t[:, k] - X[k][:3]
                 ne = ca.sqrt(ca.dot(e, e) + _FEATURE_EPS_M**2)
-                J += self.w_f * (u_f_norm - ca.dot(P_f, e) / ne)
-                hx[:3, :3] = self.w_f * u_f_norm * (ca.SX.eye(3) - e @ e.T / ne**2) / ne**2
+                J += w_f_s * (u_f_norm - ca.dot(P_f, e) / ne)
+                hx[:3, :3] = w_f_s * u_f_norm * (ca.SX.eye(3) - e @ e.T / ne**2) / ne**2
             hess_blocks.append(hx)
             if k == N:
                 break
@@ -253,9 +263,9 @@ class OtMpc:
             w.append(U[k])
             lbw += [*(-umax), 0.0, 0.0]
             ubw += [*umax, inf, inf]
-            J += a_k.T @ W_u @ a_k + w_s * (sd + sd**2 + sz + sz**2)
-            hess_blocks.append(ca.diag(ca.SX([*(2 * np.array(c.w_u)), 2 * w_s, 2 * w_s])))
-            x_next = F(X[k], a_k, P_t[:, k], P_t[:, k + 1])
+            J += ca.dot(w_u_s, a_k**2) + w_s * (sd + sd**2 + sz + sz**2)
+            hess_blocks.append(ca.diag(ca.vertcat(2 * w_u_s, 2 * w_s, 2 * w_s)))
+            x_next = F(X[k], a_k, P_t[:, k], P_t[:, k + 1], C)
             rel = x_next[:3] - P_t[:, k + 1]
             d2 = ca.dot(rel, rel)
             g += [X[k + 1] - x_next, d2 + sd, d2 - sd, x_next[2] + sz, x_next[2] - sz]
@@ -263,7 +273,7 @@ class OtMpc:
             ubg += [0.0] * NX + [inf, c.d_max_m**2, inf, c.z_max_m]
 
         wv = ca.vertcat(*w)
-        pv = ca.vertcat(P_x0, ca.vec(P_t), P_f)
+        pv = ca.vertcat(P_x0, ca.vec(P_t), P_f, C)
         gv = ca.vertcat(*g)
         nw = int(wv.numel())
         # objective-only convexified Hessian, block-diagonal in the variable order above
@@ -339,7 +349,7 @@ class OtMpc:
             hi = np.minimum(lo + 1, N - 1)
             frac = (tau - lo)[:, None]
             U = (1.0 - frac) * us[lo] + frac * us[hi]
-        X = np.asarray(self._rollout(x0s, U.T, pt[:-1].T, pt[1:].T)).T  # (N, 12), scaled
+        X = np.asarray(self._rollout(x0s, U.T, pt[:-1].T, pt[1:].T, self._p_const_rows)).T  # (N, 12), scaled
         X = np.vstack([x0s, X])
         w = np.zeros(self._nw)
         w[self._idx_x] = X
@@ -389,7 +399,7 @@ class OtMpc:
         w0 = self._initial_guess(x0s, pt, t_s)
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[self._idx_x[0]] = ubw[self._idx_x[0]] = x0s  # x_0 = x(t)
-        p = np.concatenate([x0, pt.ravel(), u_f])  # ca.vec of the 3 x (N+1) parameter = row-major (N+1, 3)
+        p = np.concatenate([x0, pt.ravel(), u_f, self._p_const])  # ca.vec of 3 x (N+1) = row-major (N+1, 3)
         try:
             if self._nlp is None:
                 w, iters, ok, ret = self._rti_step(w0, p, lbw, ubw)
