@@ -253,8 +253,7 @@ class WholeBodyOcp:
         self.u_bounds = (u_lb, u_ub)
         self._lbw, self._ubw = np.tile(u_lb, N), np.tile(u_ub, N)
         la = cfg.sl_mpc.attitude_lookahead_s
-        self._at_rp, self._at_yaw = self._lookahead(la[0]), self._lookahead(la[2])
-        self._at_gimbal = self._lookahead(cfg.sl_mpc.gimbal_lookahead_s)
+        self._ahead = self._lookaheads((la[0], la[2], cfg.sl_mpc.gimbal_lookahead_s))
         self.reset()
 
     def _floor_barrier(self, x):
@@ -419,16 +418,18 @@ class WholeBodyOcp:
         return z[:n_w], float(np.sum(np.maximum(z[n_w:], 0.0))), status
 
     # ------------------------------------------------------------------ setpoints
-    def _lookahead(self, tau_s: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-        """State of the plan at t + tau_s: node k = floor(tau / dt), then RK4 under u_k for the rest."""
-        k = min(int(tau_s // self.dt_s), self.N - 1)
-        rest = tau_s - k * self.dt_s
-        F = self.model.discrete(rest, max(1, int(np.ceil(rest / 0.02)))) if rest > 1e-9 else None
-
-        def at(X: np.ndarray, U: np.ndarray) -> np.ndarray:
-            return X[k] if F is None else np.asarray(F(X[k], U[k])).ravel()
-
-        return at
+    def _lookaheads(self, taus_s: tuple[float, ...]) -> ca.Function:
+        """(X (N+1, nx), U (N, nx)) -> the plan's state at t + tau for each tau of ``taus_s``, in one call: node
+        k = floor(tau / dt), then RK4 under u_k for the rest."""
+        X, U = ca.SX.sym("X", self.N + 1, self.nx), ca.SX.sym("U", self.N, self.nu)
+        out = []
+        for tau_s in taus_s:
+            k = min(int(tau_s // self.dt_s), self.N - 1)
+            rest = tau_s - k * self.dt_s
+            x_k = X[k, :].T
+            out.append(self.model.discrete(rest, max(1, int(np.ceil(rest / 0.02))))(x_k, U[k, :].T) if rest > 1e-9
+                       else x_k)  # fmt: skip
+        return ca.Function("lookaheads", [X, U], out)
 
     def _setpoints(self, X: np.ndarray, U: np.ndarray) -> dict:
         """Autopilot setpoints read off the plan ahead of t, clipped into the bounds (flag if clipped).
@@ -441,13 +442,12 @@ class WholeBodyOcp:
         """
         L = self.model.layout
         b = self.bounds
-        x_rp = self._at_rp(X, U)
+        x_rp, x_yaw, xg = (np.asarray(x).ravel() for x in self._ahead(X, U))
         q_wb, clipped = attitude_from_thrust_axis(
-            quat_to_rot(x_rp[L.quat])[:, 2], quat_to_euler(self._at_yaw(X, U)[L.quat])[2], b.max_tilt_rad
+            quat_to_rot(x_rp[L.quat])[:, 2], quat_to_euler(x_yaw[L.quat])[2], b.max_tilt_rad
         )
         rate = x_rp[L.rate]
         rate_c = np.clip(rate, -b.body_rate_rad_s, b.body_rate_rad_s)
-        xg = self._at_gimbal(X, U)
         th = xg[L.gimbal_angle]
         th_c = np.clip(th, *b.gimbal_angle_rad)
         thr = xg[L.gimbal_rate]
@@ -483,10 +483,15 @@ def attitude_from_thrust_axis(z_b_w: np.ndarray, yaw_rad: float, max_tilt_rad: f
         d = z[:2] / h if h > 1e-12 else np.array([np.cos(yaw_rad), np.sin(yaw_rad)])
         z = np.array([d[0] * np.sin(max_tilt_rad), d[1] * np.sin(max_tilt_rad), np.cos(max_tilt_rad)])
     x_c = np.array([np.cos(yaw_rad), np.sin(yaw_rad), 0.0])
-    y_b = np.cross(z, x_c)
+    y_b = _cross(z, x_c)
     y_b /= np.linalg.norm(y_b)
-    x_b = np.cross(y_b, z)
+    x_b = _cross(y_b, z)
     return rot_to_quat(np.column_stack([x_b, y_b, z])), clipped
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors (np.cross takes ~25 us here, this ~2 us: it runs every control cycle)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _resample_rows(a: np.ndarray | None, n: int, dt_out_s: float, dt_in_s: float, name: str) -> np.ndarray:
