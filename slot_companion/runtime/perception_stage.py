@@ -61,6 +61,19 @@ class PerceptionSnapshot:
     process_s: float = 0.0  # wall time of the perception work (s)
 
 
+
+def _position_at_frame(pos_w_m, vel_w_m_s, frame_t_s: float, state_t_s: float | None) -> np.ndarray:
+    """The vehicle's position (m, world) at the frame: the state's, carried by its velocity over frame time -
+    state time (clipped to +-VO_START_MAX_GAP_S; not carried without a state time or velocity). The state a
+    frame is perceived with is the newest the control loop shared, stamped at another time than the frame (the
+    camera's latency, a busy control worker): 50 ms at 2 m/s put the camera 10 cm off, 3.5 lateral standard
+    deviations of the object measurement at 2 m (e_beta 4e-4), a bias that the filter's gate then rejects."""
+    p = np.asarray(pos_w_m, float)
+    if state_t_s is None or vel_w_m_s is None or not (math.isfinite(frame_t_s) and math.isfinite(state_t_s)):
+        return p
+    dt = float(np.clip(frame_t_s - state_t_s, -VO_START_MAX_GAP_S, VO_START_MAX_GAP_S))
+    return p + np.asarray(vel_w_m_s, float) * dt
+
 class PerceptionStage:
     def __init__(self, config: Config) -> None:
         self.cfg = config
@@ -87,6 +100,7 @@ class PerceptionStage:
         frame clock (None: the frame's own; a perception process behind its camera gets a newer state than
         the frame, and a VIO started at the frame's time with it started 1 m/s off through a takeoff)."""
         c0 = time.perf_counter()
+        p_frame = _position_at_frame(pos_w_m, vel_w_m_s, frame.t_s, state_t_s)
         R_b_c = gimbal_rotation(gimbal_rad, self.axes)
         R_w_c = quat_to_rot(q_wb) @ R_b_c
         info: dict = {"t_s": _f(frame.t_s), "detected": False}
@@ -103,7 +117,7 @@ class PerceptionStage:
                 vo_est = self._vio_step(frame, pos_w_m, q_wb, R_b_c, imu, vel_w_m_s, state_t_s,
                                         () if meas is None else (meas.bbox_px,))  # fmt: skip
                 if vo_est is not None and not vo_est.lost and len(vo_est.points_w_m):
-                    self.feature_map.insert(self._map_frame(vo_est, pos_w_m, R_w_c), frame.t_s)
+                    self.feature_map.insert(self._map_frame(vo_est, p_frame, R_w_c), frame.t_s)
             except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
                 errors += 1
                 info["error"] = f"visual-inertial odometry: {exc}"
@@ -114,7 +128,7 @@ class PerceptionStage:
                 if self._vo_started:
                     vo_est = self.vo.step(frame, R_w_c, exclude_boxes=() if meas is None else (meas.bbox_px,))
                 if vo_est is not None and not vo_est.lost and len(vo_est.points_w_m):
-                    self.feature_map.insert(self._map_frame(vo_est, pos_w_m, R_w_c), frame.t_s)
+                    self.feature_map.insert(self._map_frame(vo_est, p_frame, R_w_c), frame.t_s)
             except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
                 errors += 1
                 info["error"] = f"visual odometry: {exc}"
@@ -125,7 +139,7 @@ class PerceptionStage:
             info["bbox_px"] = [int(v) for v in meas.bbox_px]  # (u0, v0, u1, v1) of the detection, px
             use_vo = (self.cfg.runtime.state_source == "vision" and vo_est is not None and not vo_est.lost
                       and vo_est.t_s == frame.t_s)  # fmt: skip
-            p_cam = vo_est.p_w_m if use_vo else np.asarray(pos_w_m, float)
+            p_cam = vo_est.p_w_m if use_vo else p_frame
             obs = ObjectObservation(meas.z_c_m, meas.V_c_m2, R_w_c, p_cam, float(meas.range_m))
         feats = self.feature_map.points_w_m()
         if self.vio is not None:

@@ -209,16 +209,16 @@ class ControlLoop:
                 self._on_overload(change)
             if self.overload.overloaded:
                 self.counters.overloaded_ticks += 1
+            state = self.telemetry.vehicle_state()
+            if state is not None and self.perception_worker is not None:  # every tick, also a busy one
+                self.perception_worker.set_state(state.pos_w_m, state.q_wb, state.gimbal_angles_rad,
+                                                 state.vel_w_m_s, self._on_frame_clock(state.t_s),
+                                                 state.omega_b_rad_s, state.gimbal_rates_rad_s)  # fmt: skip
             if busy:
                 self.counters.skipped_cycles += 1
             else:
                 snaps = tuple(self.snapshots)
                 self.snapshots.clear()
-                state = self.telemetry.vehicle_state()
-                if state is not None and self.perception_worker is not None:
-                    self.perception_worker.set_state(state.pos_w_m, state.q_wb, state.gimbal_angles_rad,
-                                                     state.vel_w_m_s, self._on_frame_clock(state.t_s),
-                                                     state.omega_b_rad_s, state.gimbal_rates_rad_s)  # fmt: skip
                 t_plan = now + self.cfg.runtime.solve_time_s  # the instant this cycle's output reaches the wire
                 ages = None
                 if state is not None:

@@ -1,0 +1,32 @@
+"""The perception stage (runtime.perception_stage.PerceptionStage): the camera pose a frame is measured from."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from slot_companion.config import load_config
+from slot_companion.runtime.perception_stage import VO_START_MAX_GAP_S, PerceptionStage
+
+
+def _stage_and_frame():
+    stage = PerceptionStage(load_config([]))
+    meas = SimpleNamespace(z_c_m=np.array([2.0, 0.0, 0.0]), V_c_m2=np.eye(3) * 1e-3, range_m=2.0,
+                           bbox_px=(300, 220, 340, 260))  # fmt: skip
+    stage.detector.measure = lambda frame, R_w_c: meas
+    return stage, SimpleNamespace(t_s=10.0, depth_mm=None)
+
+
+def test_the_object_is_measured_from_the_camera_at_the_frame_not_at_the_state():
+    """A state stamped 40 ms after the frame, the vehicle at 2 m/s: the observation's camera position is the
+    state's carried back 8 cm by the velocity (the filter sees the bias otherwise); without a state time (a
+    synchronous caller: the state is the frame's) or beyond VO_START_MAX_GAP_S it is not carried further."""
+    stage, frame = _stage_and_frame()
+    pos, vel, q = np.array([1.0, 2.0, 1.5]), np.array([2.0, 0.0, -0.5]), np.array([1.0, 0.0, 0.0, 0.0])
+    snap = stage.process(frame, pos, q, np.array([0.3]), vel_w_m_s=vel, state_t_s=10.04)
+    np.testing.assert_allclose(snap.observation.p_cam_w_m, pos - 0.04 * vel, atol=1e-12)
+    snap = stage.process(frame, pos, q, np.array([0.3]), vel_w_m_s=vel)
+    np.testing.assert_allclose(snap.observation.p_cam_w_m, pos)
+    snap = stage.process(frame, pos, q, np.array([0.3]), vel_w_m_s=vel, state_t_s=11.0)
+    np.testing.assert_allclose(snap.observation.p_cam_w_m, pos - VO_START_MAX_GAP_S * vel, atol=1e-12)
