@@ -37,8 +37,8 @@ def attitude_at_frame(q_wb, gimbal_rad, omega_b_rad_s, gimbal_rate_rad_s, dt_s: 
     """The attitude q_wb and gimbal angles (rad) carried by ``dt_s`` (s, frame time - state time, either sign,
     clipped to +-FRAME_STATE_MAX_DT_S; 0 when not finite) at the body rates (FLU, rad/s) and gimbal rates: the
     camera's rotation at the frame, which the state, stamped at another time, is not while the gimbal sweeps
-    (up to 2 rad/s: 0.06 rad in 30 ms, beyond the VIO's gate). The position stays the state's (the VO / VIO
-    starts carry it with the state's time)."""
+    (up to 2 rad/s: 0.06 rad in 30 ms, beyond the VIO's gate). The position is carried in the perception stage
+    (by the velocity, for the object measurement and the map; the VO / VIO starts carry it with the state's time)."""
     dt = float(np.clip(dt_s, -FRAME_STATE_MAX_DT_S, FRAME_STATE_MAX_DT_S)) if math.isfinite(dt_s) else 0.0
     q = quat_turned_by_body_rate(np.asarray(q_wb, float), omega_b_rad_s, dt)
     return q, np.asarray(gimbal_rad, float) + np.asarray(gimbal_rate_rad_s, float) * dt
