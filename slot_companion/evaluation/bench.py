@@ -29,6 +29,7 @@ ENTRIES: dict[str, str] = {
     "vio": "slot_companion.evaluation.vio_bench:vio",
     "lockstep": "slot_companion.evaluation.lockstep:bench",
     "perception_split": "slot_companion.evaluation.realtime_bench:perception_split",
+    "daemon": "slot_companion.evaluation.realtime_bench:daemon",
 }
 
 

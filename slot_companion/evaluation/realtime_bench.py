@@ -1,4 +1,13 @@
-"""``slot-companion bench`` entry ``perception_split``: control-cycle times with perception beside it.
+"""``slot-companion bench`` entries for real time: ``perception_split`` and ``daemon``.
+
+``daemon``: the real daemon loop (telemetry, scheduler, the control worker, the perception process, the
+setpoint streamer) flying the bundled SITL's ``ellipse`` for :data:`DAEMON_OFFBOARD_S` of OFFBOARD, exactly
+as ``fly`` does. The SITL runs in its own process beside it (an in-process vehicle would share the
+companion's interpreter lock and distort the timing measured; on a drone the autopilot has its own
+computer). It reports issue 10's figures: the control cycle's distribution, the on-time share, the
+control rate, re-sent setpoints, the setpoint interval and the event-loop lag.
+
+``perception_split``: control-cycle times with perception beside it.
 
 The question the daemon's design answers with it: run the perception stage (detector, VO, feature map) in a
 thread of the control process, or in its own process? The control cycle (the real pipeline, 100 Hz, paced
@@ -25,6 +34,7 @@ from .perception_bench import orbit_pose
 
 FRAME_RATE_HZ = 30.0
 CONTROL_CYCLES = 600
+DAEMON_OFFBOARD_S = 15.0  # s of OFFBOARD the ``daemon`` entry flies (about 25 s of wall time)
 
 
 def _frames(config: Config, n: int = 60) -> list:
@@ -111,4 +121,29 @@ def perception_split(config: Config, rng: np.random.Generator) -> dict:
     proc.join(5.0)
     for key in ("median_ms", "p99_ms", "max_ms", "n"):  # the bench's keys: the control cycle in the daemon's design
         out[key] = out["process"][key]
+    return out
+
+
+def daemon(config: Config, rng: np.random.Generator) -> dict:
+    """The real daemon loop against the SITL (see the module); the flight log's path is reported."""
+    from .sitl_mission import fly
+
+    _, summary = fly(config, scenario="ellipse", duration_s=DAEMON_OFFBOARD_S, seed=int(rng.integers(0, 1000)))
+    return daemon_figures(summary)
+
+
+def daemon_figures(summary: dict) -> dict:
+    """Issue 10's figures from a ``fly`` summary: the control cycle (median / p99 / max ms, n), ``on_time_share``,
+    ``control_rate_hz`` (control cycles per second of setpoint streaming), ``resent_pct`` (setpoints re-sent),
+    the setpoint interval and the event-loop lag (ms), the overloaded ticks, the mission's result, its log."""
+    d = summary["daemon"]
+    streamed_s = d["setpoints_sent"] / d["setpoint_rate_hz"] if d.get("setpoint_rate_hz") else float("nan")
+    out = {key: d["cycle_ms"][key] for key in ("median_ms", "p99_ms", "max_ms", "n")}
+    out.update(
+        on_time_share=d["on_time_share"], control_rate_hz=round(d["cycles"] / streamed_s, 1),
+        resent_pct=round(100.0 * d["setpoints_resent"] / max(1, d["setpoints_sent"]), 2),
+        setpoint_interval_p99_ms=d["setpoint_interval_ms"]["p99_ms"],
+        max_setpoint_gap_ms=round(1e3 * d["max_setpoint_gap_s"], 1), loop_lag_p99_ms=d["loop_lag_ms"]["p99_ms"],
+        overloaded_ticks=d["overloaded_ticks"], mission=summary["result"], flight_log=summary["flight_log"],
+    )  # fmt: skip
     return out

@@ -1,0 +1,34 @@
+"""``slot-companion bench --only daemon``: issue 10's figures read off a ``fly`` summary."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slot_companion.config import load_config
+from slot_companion.evaluation import bench, realtime_bench
+
+
+def test_the_daemon_entry_flies_the_sitl_and_reports_the_real_time_figures(monkeypatch):
+    summary = {
+        "result": "completed", "flight_log": "logs/flight-x.jsonl",
+        "daemon": {"setpoint_rate_hz": 100.0, "setpoints_sent": 2000, "setpoints_resent": 30, "cycles": 1600,
+                   "on_time_share": 0.81, "max_setpoint_gap_s": 0.0234, "overloaded_ticks": 12,
+                   "cycle_ms": {"median_ms": 6.0, "p99_ms": 15.0, "max_ms": 30.0, "n": 1600},
+                   "setpoint_interval_ms": {"median_ms": 10.0, "p99_ms": 15.5, "max_ms": 23.4, "n": 1999},
+                   "loop_lag_ms": {"median_ms": 0.7, "p99_ms": 4.5, "max_ms": 9.0, "n": 2000}},
+    }  # fmt: skip
+    calls = []
+
+    def fake_fly(config, **kw):
+        calls.append(kw)
+        return None, summary
+
+    monkeypatch.setattr("slot_companion.evaluation.sitl_mission.fly", fake_fly)
+    out = bench.run(load_config([]), ["daemon"])["daemon"]
+    assert calls and calls[0]["scenario"] == "ellipse" and calls[0]["duration_s"] == realtime_bench.DAEMON_OFFBOARD_S
+    assert out["median_ms"] == 6.0 and out["p99_ms"] == 15.0 and out["n"] == 1600
+    assert out["control_rate_hz"] == 80.0  # 1600 cycles in the 20 s that 2000 setpoints at 100 Hz took
+    assert out["resent_pct"] == 1.5 and out["on_time_share"] == 0.81
+    assert out["setpoint_interval_p99_ms"] == 15.5 and out["max_setpoint_gap_ms"] == 23.4
+    assert out["loop_lag_p99_ms"] == 4.5 and out["mission"] == "completed"
+    assert np.isfinite(out["control_rate_hz"])
