@@ -41,7 +41,7 @@ def compile_cached(fn: ca.Function) -> tuple[ca.Function, bool, str]:
         if not lib.exists():
             cache.mkdir(parents=True, exist_ok=True)
             with open(cache / f"{name}.lock", "w") as lock:
-                fcntl.flock(lock, fcntl.LOCK_EX)  # another builder (a test worker, the perception process) waits
+                fcntl.flock(lock, fcntl.LOCK_EX)  # another builder (a test worker, a second companion) waits
                 if not lib.exists():
                     log.info("compiling %s to C once (cached in %s); this takes a while", fn.name(), cache)
                     _build(fn, name, cc, lib)
