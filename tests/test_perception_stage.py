@@ -30,3 +30,20 @@ def test_the_object_is_measured_from_the_camera_at_the_frame_not_at_the_state():
     np.testing.assert_allclose(snap.observation.p_cam_w_m, pos)
     snap = stage.process(frame, pos, q, np.array([0.3]), vel_w_m_s=vel, state_t_s=11.0)
     np.testing.assert_allclose(snap.observation.p_cam_w_m, pos - VO_START_MAX_GAP_S * vel, atol=1e-12)
+
+
+def test_a_frame_too_far_from_the_vehicle_state_is_not_perceived_and_is_counted():
+    """The perception process skips a frame whose state is more than FRAME_STATE_MAX_DT_S away (its camera pose is
+    not known), either way; the control loop counts it as ``frames_stale``."""
+    from slot_companion.runtime.daemon import Counters
+    from slot_companion.runtime.perception_worker import FRAME_STATE_MAX_DT_S, stale_frame
+    from slot_companion.runtime.scheduler import ControlLoop
+
+    assert not stale_frame(10.0, 10.0 + 0.9 * FRAME_STATE_MAX_DT_S)
+    assert stale_frame(10.0, 10.0 + 1.1 * FRAME_STATE_MAX_DT_S) and stale_frame(10.0, 10.0 - 1.1 * FRAME_STATE_MAX_DT_S)
+    assert not stale_frame(10.0, None)  # the state's time unknown: perceived, as before
+    counters = Counters()
+    loop = ControlLoop(load_config([]), None, SimpleNamespace(), None, None, counters, lambda: 0.0, 0.0)
+    loop._on_perception("stale", "+0.300 s")
+    assert counters.frames_stale == 1 and counters.frames == 0 and not loop.snapshots
+    loop.close()

@@ -33,6 +33,16 @@ IMU_PENDING_MAX = 2 * IMU_RING  # readings kept for frames to come (a stalled ca
 FRAME_STATE_MAX_DT_S = 0.1  # s: the state's attitude and gimbal are carried to its frame's time over at most this
 
 
+def stale_frame(frame_t_s: float, state_t_s: float | None) -> bool:
+    """Whether a frame is too far (more than FRAME_STATE_MAX_DT_S, s) from the vehicle state it would be perceived
+    with to know the camera's pose at it: not perceived (counted ``frames_stale``), so that a perception process
+    behind its camera skips to the fresh frames. In a starved CI flight the frames were 100-455 ms old when fused
+    and took 20-70 ms each to perceive (9 ms on a quiet machine); the pose is carried to a frame over 0.1 s at
+    most, the object's estimate sat 0.7 m above it, and the filter's gate refused 40 of 53 detections.
+    Unknown state time (None): not stale."""
+    return state_t_s is not None and abs(float(frame_t_s) - float(state_t_s)) > FRAME_STATE_MAX_DT_S
+
+
 def attitude_at_frame(q_wb, gimbal_rad, omega_b_rad_s, gimbal_rate_rad_s, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     """The attitude q_wb and gimbal angles (rad) carried by ``dt_s`` (s, frame time - state time, either sign,
     clipped to +-FRAME_STATE_MAX_DT_S; 0 when not finite) at the body rates (FLU, rad/s) and gimbal rates: the
@@ -167,13 +177,16 @@ def _main(config, camera_url: str, state, send, stop, stride, imu: ImuRing) -> N
             if s[0] != 1.0 or not math.isfinite(frame.t_s):
                 send.send(("no_state", ""))
                 continue
+            state_t = float(s[11 + n_g]) if math.isfinite(s[11 + n_g]) else None
+            if stale_frame(frame.t_s, state_t):  # its IMU readings stay pending, for the next frame
+                send.send(("stale", f"{frame.t_s - state_t:+.3f} s"))
+                continue
             new, imu_seen, lost = imu.read(imu_seen)
             pending += new
             imu_lost += lost + max(0, len(pending) - IMU_PENDING_MAX)
             pending = pending[-IMU_PENDING_MAX:]
             k = next((i for i, r in enumerate(pending) if r.t_s > frame.t_s), len(pending))
             upto, pending = pending[:k], pending[k:]
-            state_t = float(s[11 + n_g]) if math.isfinite(s[11 + n_g]) else None
             started = stage.vio is not None and stage.vio.initialized
             q, gimbal = attitude_at_frame(s[4:8], s[8:8 + n_g], s[12 + n_g:15 + n_g], s[15 + n_g:15 + 2 * n_g],
                                           frame.t_s - (math.nan if state_t is None else state_t))  # fmt: skip
