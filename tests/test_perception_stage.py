@@ -32,9 +32,9 @@ def test_the_object_is_measured_from_the_camera_at_the_frame_not_at_the_state():
     np.testing.assert_allclose(snap.observation.p_cam_w_m, pos - VO_START_MAX_GAP_S * vel, atol=1e-12)
 
 
-def test_a_frame_too_far_from_the_vehicle_state_is_not_perceived_and_is_counted():
-    """The perception process skips a frame whose state is more than FRAME_STATE_MAX_DT_S away (its camera pose is
-    not known), either way; the control loop counts it as ``frames_stale``."""
+def test_a_frame_too_far_from_the_vehicle_state_gives_no_object_measurement_and_is_counted():
+    """The perception process marks a frame whose state is more than FRAME_STATE_MAX_DT_S away (its camera pose is
+    not known), either way: no object measurement from it; the control loop counts it as ``frames_stale``."""
     from slot_companion.runtime.daemon import Counters
     from slot_companion.runtime.perception_worker import FRAME_STATE_MAX_DT_S, stale_frame
     from slot_companion.runtime.scheduler import ControlLoop
@@ -42,8 +42,14 @@ def test_a_frame_too_far_from_the_vehicle_state_is_not_perceived_and_is_counted(
     assert not stale_frame(10.0, 10.0 + 0.9 * FRAME_STATE_MAX_DT_S)
     assert stale_frame(10.0, 10.0 + 1.1 * FRAME_STATE_MAX_DT_S) and stale_frame(10.0, 10.0 - 1.1 * FRAME_STATE_MAX_DT_S)
     assert not stale_frame(10.0, None)  # the state's time unknown: perceived, as before
+    stage, frame = _stage_and_frame()
+    pos, q = np.array([1.0, 2.0, 1.5]), np.array([1.0, 0.0, 0.0, 0.0])
+    snap = stage.process(frame, pos, q, np.array([0.3]), state_t_s=10.3, pose_known=False)
+    assert snap.observation is None and snap.info["stale_pose"] and not snap.info["detected"]
     counters = Counters()
     loop = ControlLoop(load_config([]), None, SimpleNamespace(), None, None, counters, lambda: 0.0, 0.0)
-    loop._on_perception("stale", "+0.300 s")
-    assert counters.frames_stale == 1 and counters.frames == 0 and not loop.snapshots
+    loop._on_perception("snapshot", snap)
+    loop._on_perception("snapshot", stage.process(frame, pos, q, np.array([0.3]), state_t_s=10.0))
+    assert counters.frames_stale == 1 and counters.frames == 2 and len(loop.snapshots) == 2
+    assert loop.snapshots[1].observation is not None
     loop.close()

@@ -60,7 +60,7 @@ class Counters:
     frames: int = 0
     frames_skipped: int = 0  # frames replaced by a newer one before a cycle took them
     frames_shed: int = 0  # frames not perceived while overloaded (runtime.overload.frame_stride)
-    frames_stale: int = 0  # frames not perceived: too far from the newest vehicle state (perception_worker.stale_frame)
+    frames_stale: int = 0  # frames too far from the vehicle state for the object (perception_worker.stale_frame)
     imu_forwarded: int = 0  # HIGHRES_IMU readings given to the perception process (vision_estimator: vio)
     imu_rejected: int = 0  # HIGHRES_IMU readings refused (not finite, beyond a sensor's range)
     frame_stalls: int = 0

@@ -91,14 +91,17 @@ class PerceptionStage:
         self._vo_started = False
 
     def process(self, frame: Frame, pos_w_m: np.ndarray, q_wb: np.ndarray, gimbal_rad: np.ndarray, imu=(),
-                vel_w_m_s=None, state_t_s: float | None = None) -> PerceptionSnapshot:  # fmt: skip
+                vel_w_m_s=None, state_t_s: float | None = None,
+                pose_known: bool = True) -> PerceptionSnapshot:  # fmt: skip
         """Perceive ``frame`` taken with the vehicle at ``pos_w_m`` (m, world), attitude ``q_wb`` and gimbal
         joint angles ``gimbal_rad`` (the vehicle state at the frame; finite, checked by the caller).
         ``imu``: the IMU samples since the previous frame, up to this one (objects with ``t_s``,
         ``gyro_rad_s``, ``accel_m_s2``, body FLU), for ``vision_estimator: vio``; ``vel_w_m_s`` the
         vehicle's velocity (m/s, world), which starts the VIO at ``state_t_s``, the time of that state on the
         frame clock (None: the frame's own; a perception process behind its camera gets a newer state than
-        the frame, and a VIO started at the frame's time with it started 1 m/s off through a takeoff)."""
+        the frame, and a VIO started at the frame's time with it started 1 m/s off through a takeoff).
+        ``pose_known`` False (the state too far from the frame): no object measurement and no map insert from this
+        frame, ``info["stale_pose"]`` set; the VO / VIO step as usual."""
         c0 = time.perf_counter()
         p_frame = _position_at_frame(pos_w_m, vel_w_m_s, frame.t_s, state_t_s)
         R_b_c = gimbal_rotation(gimbal_rad, self.axes)
@@ -106,8 +109,10 @@ class PerceptionStage:
         info: dict = {"t_s": _f(frame.t_s), "detected": False}
         errors = 0
         meas = None
+        if not pose_known:
+            info["stale_pose"] = True
         try:
-            meas = self.detector.measure(frame, R_w_c)
+            meas = self.detector.measure(frame, R_w_c) if pose_known else None
         except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
             errors += 1
             info["error"] = f"object perception: {exc}"
@@ -116,7 +121,7 @@ class PerceptionStage:
             try:
                 vo_est = self._vio_step(frame, pos_w_m, q_wb, R_b_c, imu, vel_w_m_s, state_t_s,
                                         () if meas is None else (meas.bbox_px,))  # fmt: skip
-                if vo_est is not None and not vo_est.lost and len(vo_est.points_w_m):
+                if pose_known and vo_est is not None and not vo_est.lost and len(vo_est.points_w_m):
                     self.feature_map.insert(self._map_frame(vo_est, p_frame, R_w_c), frame.t_s)
             except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
                 errors += 1
@@ -127,7 +132,7 @@ class PerceptionStage:
                     self._start_vo(frame, pos_w_m, R_w_c, vel_w_m_s, state_t_s)
                 if self._vo_started:
                     vo_est = self.vo.step(frame, R_w_c, exclude_boxes=() if meas is None else (meas.bbox_px,))
-                if vo_est is not None and not vo_est.lost and len(vo_est.points_w_m):
+                if pose_known and vo_est is not None and not vo_est.lost and len(vo_est.points_w_m):
                     self.feature_map.insert(self._map_frame(vo_est, p_frame, R_w_c), frame.t_s)
             except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
                 errors += 1

@@ -159,9 +159,6 @@ class ControlLoop:
         if kind == "shed":
             c.frames_shed += 1
             return
-        if kind == "stale":
-            c.frames_stale += 1
-            return
         if kind in ("corrupt", "closed"):
             c.frame_errors += 1
             if kind == "closed":
@@ -171,6 +168,8 @@ class ControlLoop:
         if kind != "snapshot":
             return
         snap = payload
+        if snap.info.get("stale_pose"):
+            c.frames_stale += 1
         if self.frame_clock == "autopilot":
             now = self.clock()
             t = autopilot_time_to_local(self.link, snap.t_s, now, max_early_s=1.0)
