@@ -52,4 +52,6 @@ def test_a_frame_too_far_from_the_vehicle_state_gives_no_object_measurement_and_
     loop._on_perception("snapshot", stage.process(frame, pos, q, np.array([0.3]), state_t_s=10.0))
     assert counters.frames_stale == 1 and counters.frames == 2 and len(loop.snapshots) == 2
     assert loop.snapshots[1].observation is not None
+    loop._on_perception("stale", "+0.300 s")  # without the VIO the process does not perceive it at all
+    assert counters.frames_stale == 2 and counters.frames == 2
     loop.close()

@@ -35,8 +35,10 @@ FRAME_STATE_MAX_DT_S = 0.1  # s: the state's attitude and gimbal are carried to 
 
 def stale_frame(frame_t_s: float, state_t_s: float | None) -> bool:
     """Whether a frame is too far (more than FRAME_STATE_MAX_DT_S, s) from the vehicle state it is perceived with
-    to know the camera's pose at it: the object is not measured on it, nor the map extended from it (counted
-    ``frames_stale``); the VO / VIO still track it. In a starved CI flight the frames were 100-455 ms old when fused
+    to know the camera's pose at it (counted ``frames_stale``). It is not perceived, so that a perception process
+    behind its camera skips to the fresh frames; with the VIO, which must track every frame (skipping them left a
+    CI run's VIO lost to vision in 369 of 567 cycles), it is tracked but gives no object measurement and no map
+    points. In a starved CI flight the frames were 100-455 ms old when fused
     and took 20-70 ms each to perceive (9 ms on a quiet machine); the pose is carried to a frame over 0.1 s at
     most, the object's estimate sat 0.7 m above it, and the filter's gate refused 40 of 53 detections.
     Unknown state time (None): not stale."""
@@ -178,6 +180,10 @@ def _main(config, camera_url: str, state, send, stop, stride, imu: ImuRing) -> N
                 send.send(("no_state", ""))
                 continue
             state_t = float(s[11 + n_g]) if math.isfinite(s[11 + n_g]) else None
+            stale = stale_frame(frame.t_s, state_t)
+            if stale and stage.vio is None:  # not perceived: skip to the fresh frames (the VIO tracks every one)
+                send.send(("stale", f"{frame.t_s - state_t:+.3f} s"))
+                continue
             new, imu_seen, lost = imu.read(imu_seen)
             pending += new
             imu_lost += lost + max(0, len(pending) - IMU_PENDING_MAX)
@@ -188,7 +194,7 @@ def _main(config, camera_url: str, state, send, stop, stride, imu: ImuRing) -> N
             q, gimbal = attitude_at_frame(s[4:8], s[8:8 + n_g], s[12 + n_g:15 + n_g], s[15 + n_g:15 + 2 * n_g],
                                           frame.t_s - (math.nan if state_t is None else state_t))  # fmt: skip
             snap = stage.process(frame, s[1:4], q, gimbal, imu=upto, vel_w_m_s=s[8 + n_g:11 + n_g],
-                                 state_t_s=state_t, pose_known=not stale_frame(frame.t_s, state_t))  # fmt: skip
+                                 state_t_s=state_t, pose_known=not stale)  # fmt: skip
             if stage.vio is not None and not started and stage.vio.initialized and state_t is not None:
                 pending = [r for r in pending if r.t_s > state_t]  # before the VIO's start
             if stage.vio is not None:

@@ -159,6 +159,9 @@ class ControlLoop:
         if kind == "shed":
             c.frames_shed += 1
             return
+        if kind == "stale":  # not perceived: too far from the vehicle state
+            c.frames_stale += 1
+            return
         if kind in ("corrupt", "closed"):
             c.frame_errors += 1
             if kind == "closed":
