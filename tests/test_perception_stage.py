@@ -55,3 +55,19 @@ def test_a_frame_too_far_from_the_vehicle_state_gives_no_object_measurement_and_
     loop._on_perception("stale", "+0.300 s")  # without the VIO the process does not perceive it at all
     assert counters.frames_stale == 2 and counters.frames == 2
     loop.close()
+
+
+def test_the_vo_starts_at_the_vehicle_position_at_its_frame_and_waits_for_a_state_near_it():
+    """The VO's start: the state's position carried to the frame by the velocity; a state more than
+    VO_START_MAX_GAP_S from the frame starts nothing (the next frame, with a fresher state, does)."""
+    stage, _ = _stage_and_frame()
+    starts = []
+    stage.vo.reset = lambda t_s, p, R: starts.append((t_s, np.array(p)))
+    stage.vo.step = lambda *a, **k: None
+    frame = SimpleNamespace(t_s=10.0, depth_mm=np.zeros((2, 2), np.uint16))
+    pos, vel, q = np.array([1.0, 2.0, 1.5]), np.array([2.0, 0.0, -0.5]), np.array([1.0, 0.0, 0.0, 0.0])
+    stage.process(frame, pos, q, np.array([0.3]), vel_w_m_s=vel, state_t_s=10.0 + 1.5 * VO_START_MAX_GAP_S)
+    assert not starts and not stage._vo_started
+    stage.process(frame, pos, q, np.array([0.3]), vel_w_m_s=vel, state_t_s=10.05)
+    assert len(starts) == 1 and starts[0][0] == 10.0
+    np.testing.assert_allclose(starts[0][1], pos - 0.05 * vel, atol=1e-12)

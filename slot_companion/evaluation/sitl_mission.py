@@ -215,7 +215,7 @@ def fly(
     try:
         result, log_path = asyncio.run(serve(
             config, url=f"udpin:127.0.0.1:{mav_port}", camera_url=f"sitl://127.0.0.1:{cam_port}",
-            mission=mission, log_dir=str(out_dir), seed=0 if seed is None else seed, start_mode="auto",
+            mission=mission, log_dir=str(out_dir), start_mode="auto",
             on_status=on_status, pipeline=pipeline,
         ))  # fmt: skip
         if on_status is not None:

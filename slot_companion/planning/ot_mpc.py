@@ -150,8 +150,6 @@ class OtMpc:
         self.n = c.horizon_steps
         self.dt_s = c.dt_s
         self.mode = c.mode
-        self.w_p = c.w_p
-        self.w_f = c.w_features
         e_rho, e_beta = config.sensor_model.e_rho, config.sensor_model.e_beta
         q = config.object_estimator.process_noise_m2_s
         rate_hz = information_rate_hz(config.camera.rate_hz, config.object_estimator.noise_correlation_s)

@@ -61,7 +61,6 @@ class PerceptionSnapshot:
     process_s: float = 0.0  # wall time of the perception work (s)
 
 
-
 def _position_at_frame(pos_w_m, vel_w_m_s, frame_t_s: float, state_t_s: float | None) -> np.ndarray:
     """The vehicle's position (m, world) at the frame: the state's, carried by its velocity over frame time -
     state time (clipped to +-VO_START_MAX_GAP_S; not carried without a state time or velocity). The state a
@@ -73,6 +72,7 @@ def _position_at_frame(pos_w_m, vel_w_m_s, frame_t_s: float, state_t_s: float | 
         return p
     dt = float(np.clip(frame_t_s - state_t_s, -VO_START_MAX_GAP_S, VO_START_MAX_GAP_S))
     return p + np.asarray(vel_w_m_s, float) * dt
+
 
 class PerceptionStage:
     def __init__(self, config: Config) -> None:
@@ -129,7 +129,7 @@ class PerceptionStage:
         elif frame.depth_mm is not None:
             try:
                 if not self._vo_started:
-                    self._start_vo(frame, pos_w_m, R_w_c, vel_w_m_s, state_t_s)
+                    self._start_vo(frame, p_frame, R_w_c, state_t_s)
                 if self._vo_started:
                     vo_est = self.vo.step(frame, R_w_c, exclude_boxes=() if meas is None else (meas.bbox_px,))
                 if pose_known and vo_est is not None and not vo_est.lost and len(vo_est.points_w_m):
@@ -160,17 +160,13 @@ class PerceptionStage:
             pts = pos_w_m + ((pts - est.p_w_m) @ est.R_w_c) @ R_w_c.T
         return pts
 
-    def _start_vo(self, frame, pos_w_m, R_w_c, vel_w_m_s, state_t_s) -> None:
-        """Start the VO at ``frame`` from the given state, carried back to the frame's time by its velocity (at
-        most ``VO_START_MAX_GAP_S``; a frame further from the state waits for a fresher one)."""
-        p = np.asarray(pos_w_m, float)
-        if state_t_s is not None:
-            gap = float(state_t_s) - float(frame.t_s)
-            if abs(gap) > VO_START_MAX_GAP_S:
-                return
-            if vel_w_m_s is not None:
-                p = p - np.asarray(vel_w_m_s, float) * gap
-        self.vo.reset(frame.t_s, p, R_w_c)
+    def _start_vo(self, frame, p_frame_w_m, R_w_c, state_t_s) -> None:
+        """Start the VO at ``frame`` from the vehicle's position at it (``_position_at_frame``: the state's, carried
+        by its velocity), when the state is at most ``VO_START_MAX_GAP_S`` from the frame; a frame further from
+        the state waits for a fresher one."""
+        if state_t_s is not None and abs(float(state_t_s) - float(frame.t_s)) > VO_START_MAX_GAP_S:
+            return
+        self.vo.reset(frame.t_s, p_frame_w_m, R_w_c)
         self._vo_started = True
 
     def _vio_step(self, frame, pos_w_m, q_wb, R_b_c, imu, vel_w_m_s, state_t_s, boxes) -> VoEstimate | None:

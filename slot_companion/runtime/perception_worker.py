@@ -38,10 +38,9 @@ def stale_frame(frame_t_s: float, state_t_s: float | None) -> bool:
     to know the camera's pose at it (counted ``frames_stale``). It is not perceived, so that a perception process
     behind its camera skips to the fresh frames; with the VIO, which must track every frame (skipping them left a
     CI run's VIO lost to vision in 369 of 567 cycles), it is tracked but gives no object measurement and no map
-    points. In a starved CI flight the frames were 100-455 ms old when fused
-    and took 20-70 ms each to perceive (9 ms on a quiet machine); the pose is carried to a frame over 0.1 s at
-    most, the object's estimate sat 0.7 m above it, and the filter's gate refused 40 of 53 detections.
-    Unknown state time (None): not stale."""
+    points. In a starved CI flight the frames were 100-455 ms old when fused and took 20-70 ms each to perceive
+    (9 ms on a quiet machine); the pose is carried to a frame over 0.1 s at most, the object's estimate sat 0.7 m
+    above it, and the filter's gate refused 40 of 53 detections. Unknown state time (None): not stale."""
     return state_t_s is not None and abs(float(frame_t_s) - float(state_t_s)) > FRAME_STATE_MAX_DT_S
 
 
@@ -50,7 +49,7 @@ def attitude_at_frame(q_wb, gimbal_rad, omega_b_rad_s, gimbal_rate_rad_s, dt_s: 
     clipped to +-FRAME_STATE_MAX_DT_S; 0 when not finite) at the body rates (FLU, rad/s) and gimbal rates: the
     camera's rotation at the frame, which the state, stamped at another time, is not while the gimbal sweeps
     (up to 2 rad/s: 0.06 rad in 30 ms, beyond the VIO's gate). The position is carried in the perception stage
-    (by the velocity, for the object measurement and the map; the VO / VIO starts carry it with the state's time)."""
+    (by the velocity, for the object measurement, the map and the VO's start; the VIO starts at the state's time)."""
     dt = float(np.clip(dt_s, -FRAME_STATE_MAX_DT_S, FRAME_STATE_MAX_DT_S)) if math.isfinite(dt_s) else 0.0
     q = quat_turned_by_body_rate(np.asarray(q_wb, float), omega_b_rad_s, dt)
     return q, np.asarray(gimbal_rad, float) + np.asarray(gimbal_rate_rad_s, float) * dt
