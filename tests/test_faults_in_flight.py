@@ -954,10 +954,12 @@ async def test_a_busy_process_per_core_sheds_perception_and_views_and_the_stream
             marks = sorted([(x, True) for x in ov] + [(x, False) for x in cleared])
             return bool([m for x, m in marks if x <= t]) and [m for x, m in marks if x <= t][-1]
 
-        # entered soon after the load starts (the window needs 1 s of ticks; the SITL's clock slips under load;
-        # measured 0.7-2.4 s after it, 2-core machine, 2026-12-21, 4 runs) ...
-        report["overload_entered_after_load_s"] = round(min((t - on for t in ov if t > on), default=-1.0), 2)
-        assert 0.0 < report["overload_entered_after_load_s"] <= 3.5, report
+        # overloaded soon after the load starts (the window needs 1 s of ticks; the SITL's clock slips under load;
+        # measured 0.7-2.4 s after it, 2-core machine, 2026-12-21, 4 runs), or already when it starts: two CI runs
+        # (2026-12-22) were on a machine overloaded without the load, one entered at 8.05 s for a load at 9.0 s ...
+        after = 0.0 if overloaded_at(on) else min((t - on for t in ov if t > on), default=float("inf"))
+        report["overloaded_after_load_s"] = round(after, 2)
+        assert after <= 3.5, report
         # ... and it does not flap: what shedding absorbs may leave it under the load, and a relapse doubles the
         # dwell (runtime.overload.max_leave_windows; tests/test_overload.py), so at most one more entry while the
         # load runs. Measured (2-core machine, 2026-12-21): with the doubling 1 or 3 transitions in 8 s of load,
