@@ -6,6 +6,7 @@ the SITL's ground-truth log, which the companion never reads.
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import pytest
@@ -38,3 +39,7 @@ def test_daemon_flies_the_sitl_mission(tmp_path):
     d = s["daemon"]
     assert d["rejected_setpoints"] == 0 and d["setpoint_rate_hz"] > 80.0
     assert s["ok"] and s["sitl_exit"] == 0
+    allowed = sorted(os.sched_getaffinity(0))  # runtime.control_cpus [0]: the SITL pinned with perception
+    if len(allowed) >= 2 and 0 in allowed:
+        others = [c for c in allowed if c != 0]
+        assert s["cpus"] == {"control": [0], "perception": others, "sitl": others}, s["cpus"]

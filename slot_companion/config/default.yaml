@@ -208,10 +208,16 @@ runtime:
   perception_latency_s: 0.01      # s, lockstep's model of the perception worker: frame -> snapshot in the control
                                   # cycle [measured here: bench perception median 3.4-3.7 ms, one control period]
   control_priority: 0             # SCHED_FIFO priority of the event loop and the control worker, 0 = normal
-                                  # scheduling (runtime.priority; needs root, CAP_SYS_NICE or LimitRTPRIO)
+                                  # scheduling (runtime.cpu_scheduling; needs root, CAP_SYS_NICE or LimitRTPRIO)
                                   # [measured here: off; on 2 cores shared with perception and the SITL, 10
                                   # made the cycles more punctual but starved perception (object in the image
                                   # 32-73 % in 3 of 5 flights): docs/results/realtime.md]
+  control_cpus: [0]               # CPUs of the event loop and the control worker; the perception process (and
+                                  # fly's SITL) run on the others (runtime.cpu_scheduling); [] = not pinned; a CPU
+                                  # this process may not use, or none left for perception: logged, not pinned
+                                  # [measured here: [0] on 2 cores, 4 + 4 fly runs of 40 s: event-loop lag p99
+                                  # 1.1-1.5 ms against 2.2-5.2 ms, setpoint interval p99 11.3-12.7 against
+                                  # 13.2-14.5 ms, perception unchanged: docs/results/realtime.md]
   overload:                       # the control loop's own timing says the computer is overloaded (runtime.overload)
     window_s: 1.0                 # s of control ticks judged together [chosen: hand-set]
     enter_late_fraction: 0.5      # late ticks (skipped, or woken > half a period late) that enter overload: half

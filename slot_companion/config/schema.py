@@ -320,6 +320,7 @@ class RuntimeConfig(_Section):
     solve_time_s: NonNeg
     perception_latency_s: NonNeg
     control_priority: Annotated[int, Field(ge=0, le=49)]  # SCHED_FIFO priority of the control threads, 0 = off
+    control_cpus: tuple[Annotated[int, Field(ge=0, le=1023)], ...]  # CPUs of the control threads, [] = not pinned
     overload: OverloadConfig
 
     @model_validator(mode="after")
@@ -328,6 +329,7 @@ class RuntimeConfig(_Section):
             self.view_planner_rate_hz <= self.control_rate_hz,
             "view_planner_rate_hz must be <= control_rate_hz",
         )
+        _rule(len(set(self.control_cpus)) == len(self.control_cpus), "control_cpus must not repeat a CPU")
         return self
 
 

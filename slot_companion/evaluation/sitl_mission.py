@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..mavlink.link import LinkError
+from ..runtime.cpu_scheduling import pin, split_cpus
 from ..runtime.flight_log import read_flight_log
 from ..runtime.mission import Mission, MissionResult
 from ..runtime.pipeline import Pipeline
@@ -193,7 +194,8 @@ def fly(
     """Fly the SITL mission; returns (result, summary). ``on_status(line)``: the daemon's live status line
     twice a second, then ``on_status(None)`` at the end. ``faults``: the SITL's timed faults (specs as its
     ``--fault``, on its clock). ``summary["ok"]``: mission completed, OFFBOARD held for the duration and the
-    vehicle ended landed and disarmed (by ground truth)."""
+    vehicle ended landed and disarmed (by ground truth). ``summary["cpus"]``: the CPUs of the control threads,
+    of perception and of the SITL (``runtime.control_cpus``; None: not pinned; a refusal's text)."""
     from sitl.faults import check_schedule, parse_fault_spec
     from sitl.scenario import load_scenario  # the mission runner may import sitl
 
@@ -212,6 +214,10 @@ def fly(
     # built before the SITL starts, whose world runs from its start: a first run compiles the planners (~30 s)
     pipeline = Pipeline(config, np.random.default_rng(0 if seed is None else seed))
     proc = start_sitl(scenario, mav_port, cam_port, gt_path, sitl_duration, seed, err_path, faults=faults)
+    split = split_cpus(config.runtime.control_cpus)  # the SITL stands in for the autopilot's own board: off the
+    cpus: dict | str | None = split if not isinstance(split, tuple) else {  # control CPUs, with perception
+        "control": sorted(split[0]), "perception": sorted(split[1]),
+        "sitl": sorted(split[1]) if pin(split[1], pid=proc.pid) is not None else "refused"}  # fmt: skip
     try:
         result, log_path = asyncio.run(serve(
             config, url=f"udpin:127.0.0.1:{mav_port}", camera_url=f"sitl://127.0.0.1:{cam_port}",
@@ -224,7 +230,7 @@ def fly(
         sitl_rc = stop_sitl(proc)
     summary: dict = {"result": result.status, "reason": result.reason, "wall_s": round(time.monotonic() - t0, 1),
                      "flight_log": log_path, "ground_truth_log": str(gt_path), "sitl_exit": sitl_rc,
-                     "timings_s": result.timings, "daemon": {k: result.counters.get(k) for k in (
+                     "timings_s": result.timings, "cpus": cpus, "daemon": {k: result.counters.get(k) for k in (
                          "setpoint_rate_hz", "setpoints_sent", "setpoints_resent", "hold_setpoints_sent",
                          "stale_holds", "stale_state_holds", "max_setpoint_gap_s", "setpoint_interval_ms", "cycles",
                          "skipped_cycles", "missed_deadlines", "on_time_share", "control_slips", "loop_lag_ms",

@@ -85,7 +85,8 @@ class ImuRing:
 
 
 class PerceptionProcess:
-    def __init__(self, config, camera_url: str) -> None:
+    def __init__(self, config, camera_url: str, cpus: set[int] | None = None) -> None:
+        """``cpus``: the CPUs the child pins itself to (None: where the OS puts it; :mod:`.cpu_scheduling`)."""
         ctx = mp.get_context("spawn")  # a fresh interpreter: no threads or sockets of the parent inherited
         self.n_g = config.gimbal.n_g
         # valid flag, pos, q_wb, gimbal angles, velocity, the state's time on the frames' clock (NaN: unknown),
@@ -96,7 +97,7 @@ class PerceptionProcess:
         self._stop = ctx.Event()
         self._stride = ctx.Value("i", 1)  # perceive every k-th frame (k > 1 while overloaded)
         self.proc = ctx.Process(target=_main, name="slot-perception", daemon=True,
-                                args=(config, camera_url, self._state, send, self._stop, self._stride, self.imu))
+                                args=(config, camera_url, self._state, send, self._stop, self._stride, self.imu, cpus))
         self._send_end = send
 
     def start(self) -> None:
@@ -138,8 +139,11 @@ class PerceptionProcess:
         self._recv.close()
 
 
-def _main(config, camera_url: str, state, send, stop, stride, imu: ImuRing) -> None:
+def _main(config, camera_url: str, state, send, stop, stride, imu: ImuRing, cpus: set[int] | None = None) -> None:
     """The child: camera -> perception stage -> snapshots to the parent, until ``stop`` or the parent is gone."""
+    from .cpu_scheduling import pin
+
+    pin(cpus)  # before any thread of OpenCV's starts: they inherit it
     from ..perception.frames import FrameCorrupt, FrameSourceClosed, FrameStalled, Intrinsics
     from ..perception.sources import open_frame_source
     from .perception_stage import PerceptionStage

@@ -19,9 +19,11 @@
 - With ``runtime.vision_estimator: vio``: each HIGHRES_IMU (at ``mavlink.imu_rate_hz``) on the frames' clock into the
   perception process's IMU ring (:meth:`ControlLoop.imu`); the shared vehicle state carries its own time on
   that clock, so that a perception process behind its camera starts the VO / VIO from the state at its time.
-- Priority (:mod:`.priority`): with ``runtime.control_priority`` > 0 (off by default: on 2 cores it starved
-  perception), the event loop's thread (telemetry, the control ticks, the setpoint stream) and the control
-  worker run under SCHED_FIFO where the OS permits it (a refusal is logged, ``control_priority_refused``).
+- Priority and cores (:mod:`.cpu_scheduling`): with ``runtime.control_priority`` > 0 (off by default: on 2
+  cores it starved perception), the event loop's thread (telemetry, the control ticks, the setpoint stream)
+  and the control worker run under SCHED_FIFO where the OS permits it (a refusal is logged,
+  ``control_priority_refused``). With ``runtime.control_cpus``, they run on those CPUs and the perception
+  process on the others (a refusal is logged, ``control_cpus_refused``).
 - Overload (:mod:`.overload`): each tick that finds the worker busy or wakes more than half a period late
   is late; too many late ticks in a window and the loop sheds work in a defined way (the view planner at
   1 / ``runtime.overload.view_rate_divisor`` of its rate, OT-MPC on every ``ot_mpc_divisor``-th cycle,
@@ -45,11 +47,11 @@ from concurrent.futures import ThreadPoolExecutor
 
 from ..mavlink import convert
 from ..mavlink.vision_messages import vo_messages
+from .cpu_scheduling import control_thread_init, pin, raise_to_realtime, restore, split_cpus, unpin
 from .flight_log import jsonable
 from .overload import OverloadChange, OverloadMonitor
 from .perception_worker import PerceptionProcess
 from .pipeline import CycleInputs, CycleOutputs
-from .priority import raise_to_realtime, restore
 from .telemetry import autopilot_time_to_local, predict_state
 
 log = logging.getLogger(__name__)
@@ -67,8 +69,11 @@ class ControlLoop:
         self.cfg, self.pipeline, self.link, self.telemetry = cfg, pipeline, link, telemetry
         self.streamer, self.counters, self.clock, self.t0 = streamer, counters, clock, t0
         self.flight_log, self.camera_url, self.frame_clock = flight_log, camera_url, frame_clock
-        self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pipeline",
-                                         initializer=raise_to_realtime, initargs=(cfg.runtime.control_priority,))
+        split = split_cpus(cfg.runtime.control_cpus)  # (control CPUs, the others), None, or a refusal's text
+        self.cpu_refusal = split if isinstance(split, str) else None
+        self.control_cpus, self.other_cpus = split if isinstance(split, tuple) else (None, None)
+        self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pipeline", initializer=control_thread_init,
+                                         initargs=(cfg.runtime.control_priority, self.control_cpus))  # fmt: skip
         self.solve: asyncio.Future | None = None
         self.solve_started_t = -math.inf  # when the running (or last) cycle was handed to the worker
         self.snapshots: deque = deque(maxlen=8)  # perception snapshots not yet taken by a cycle
@@ -90,7 +95,7 @@ class ControlLoop:
         a perception process that dies is started again after ``PERCEPTION_RESTART_S`` (counted)."""
         loop = asyncio.get_running_loop()
         while True:
-            worker = PerceptionProcess(self.cfg, self.camera_url)
+            worker = PerceptionProcess(self.cfg, self.camera_url, cpus=self.other_cpus)
             worker.start()
             if self.overload.overloaded:
                 worker.set_frame_stride(self._overload_frame_stride())
@@ -194,9 +199,14 @@ class ControlLoop:
         if isinstance(previous, str):
             log.warning("control threads at normal priority: %s", previous)
             self.mark("control_priority_refused", message=previous)
+        if self.cpu_refusal is not None:
+            log.warning("control threads not pinned: %s", self.cpu_refusal)
+            self.mark("control_cpus_refused", message=self.cpu_refusal)
+        cpus_before = pin(self.control_cpus)
         try:
             await self._ticks()
         finally:
+            unpin(cpus_before)
             restore(previous)
 
     async def _ticks(self) -> None:
