@@ -279,6 +279,8 @@ class CompanionDaemon:
                 kind = msg.get_type()
                 if kind == "LOCAL_POSITION_NED" and self.telemetry.pos is not None:
                     self._update_hover()
+                    if not self.control_running:  # the control ticks share it while they run
+                        self.control.share_state()
                 elif kind == "HEARTBEAT" and self.streamer.state == "track" and self.link.autopilot.mode != "OFFBOARD":
                     self.streamer.send_once()  # the mode left OFFBOARD: a hold now, not at the next send
         finally:

@@ -209,6 +209,17 @@ class ControlLoop:
             unpin(cpus_before)
             restore(previous)
 
+    def share_state(self):
+        """The newest vehicle state (None before one is known) to the perception process, which perceives each frame
+        with it (a frame more than 0.1 s from it is not perceived): on every control tick and, while no control
+        loop runs (before OFFBOARD, landing, the pilot flying), on each telemetry update (the daemon)."""
+        state = self.telemetry.vehicle_state()
+        if state is not None and self.perception_worker is not None:
+            self.perception_worker.set_state(state.pos_w_m, state.q_wb, state.gimbal_angles_rad,
+                                             state.vel_w_m_s, self._on_frame_clock(state.t_s),
+                                             state.omega_b_rad_s, state.gimbal_rates_rad_s)  # fmt: skip
+        return state
+
     async def _ticks(self) -> None:
         period = 1.0 / self.cfg.runtime.control_rate_hz
         loop = asyncio.get_running_loop()
@@ -224,11 +235,7 @@ class ControlLoop:
                 self._on_overload(change)
             if self.overload.overloaded:
                 self.counters.overloaded_ticks += 1
-            state = self.telemetry.vehicle_state()
-            if state is not None and self.perception_worker is not None:  # every tick, also a busy one
-                self.perception_worker.set_state(state.pos_w_m, state.q_wb, state.gimbal_angles_rad,
-                                                 state.vel_w_m_s, self._on_frame_clock(state.t_s),
-                                                 state.omega_b_rad_s, state.gimbal_rates_rad_s)  # fmt: skip
+            state = self.share_state()  # every tick, also a busy one
             if busy:
                 self.counters.skipped_cycles += 1
             else:
