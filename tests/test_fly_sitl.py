@@ -38,9 +38,10 @@ def test_daemon_flies_the_sitl_mission(tmp_path):
     assert fl["complete"] and fl["pipeline_errors"] == 0 and fl["pipeline_modes"].get("track", 0) > 0.5 * fl["cycles"]
     d = s["daemon"]
     assert d["rejected_setpoints"] == 0 and d["setpoint_rate_hz"] > 80.0
-    # perceived with a fresh state from take-off to landing, control loop or not (measured: 0 of 331 frames not;
-    # 109 of 440, from the landing on, while only the control ticks shared the state)
-    assert d["frames_stale"] < 0.1 * d["frames"], d
+    # a fresh state for the frames from take-off to landing, control loop or not: measured 0 frames newer than the
+    # state by > 0.1 s in 331 perceived; 104 of 440, from the landing on, while only the control ticks shared it
+    # (frames older than the state are the perception process behind its camera: 69 skipped in a slow CI run)
+    assert d["frames_state_old"] < 0.1 * d["frames"], d
     assert s["ok"] and s["sitl_exit"] == 0
     allowed = sorted(os.sched_getaffinity(0))  # runtime.control_cpus [0]: the SITL pinned with perception
     if len(allowed) >= 2 and 0 in allowed:

@@ -61,6 +61,7 @@ class Counters:
     frames_skipped: int = 0  # frames replaced by a newer one before a cycle took them
     frames_shed: int = 0  # frames not perceived while overloaded (runtime.overload.frame_stride)
     frames_stale: int = 0  # frames too far from the vehicle state for the object (perception_worker.stale_frame)
+    frames_state_old: int = 0  # of those, frames newer than the state (no fresh state shared), not the reverse
     imu_forwarded: int = 0  # HIGHRES_IMU readings given to the perception process (vision_estimator: vio)
     imu_rejected: int = 0  # HIGHRES_IMU readings refused (not finite, beyond a sensor's range)
     frame_stalls: int = 0

@@ -164,8 +164,9 @@ class ControlLoop:
         if kind == "shed":
             c.frames_shed += 1
             return
-        if kind == "stale":  # not perceived: too far from the vehicle state
+        if kind == "stale":  # not perceived: too far from the vehicle state (payload: frame - state time, signed)
             c.frames_stale += 1
+            c.frames_state_old += str(payload).startswith("+")
             return
         if kind in ("corrupt", "closed"):
             c.frame_errors += 1
