@@ -236,8 +236,8 @@ def fly(
                          "skipped_cycles", "missed_deadlines", "on_time_share", "control_slips", "loop_lag_ms",
                          "pipeline_errors", "rejected_setpoints", "frames", "frames_skipped", "cycle_ms",
                          "perception_ms", "view_planner_ms", "view_slots_deferred", "overload_transitions",
-                         "overloaded_ticks", "frames_shed", "frames_stale", "frames_state_old", "imu_forwarded", "imu_rejected",
-                         "hover_thrust")}}  # fmt: skip
+                         "overloaded_ticks", "frames_shed", "frames_stale", "frames_state_old", "imu_forwarded",
+                         "imu_rejected", "hover_thrust")}}  # fmt: skip
     try:
         summary["flight_log_summary"] = flight_log_summary(log_path)
         gt = ground_truth_summary(gt_path, config.camera)
