@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from . import __version__
-from .config import Config, ConfigError, load_config
+from .config import SITL_SENSOR_PATH, Config, ConfigError, load_config
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -131,9 +131,10 @@ def _fly_args(parser: argparse.ArgumentParser) -> None:
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
+    """The SITL mission, flown with the SITL's calibrated sensor model beneath ``--config`` (as ``eval``)."""
     from .evaluation.sitl_mission import fly_command
 
-    return fly_command(config_from_args(args), args)
+    return fly_command(load_config([str(SITL_SENSOR_PATH), *args.config], args.overrides), args)
 
 
 #: subcommand -> (help, argument adder, handler); later modules add theirs here.

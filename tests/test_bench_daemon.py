@@ -1,10 +1,11 @@
-"""``slot-companion bench --only daemon``: issue 10's figures read off a ``fly`` summary."""
+"""``slot-companion bench --only daemon``: issue 10's figures read off a ``fly`` summary; ``fly`` and the entry fly
+the SITL's calibrated sensor model."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from slot_companion.config import load_config
+from slot_companion.config import SITL_SENSOR_PATH, load_config
 from slot_companion.evaluation import bench, realtime_bench
 
 
@@ -20,15 +21,31 @@ def test_the_daemon_entry_flies_the_sitl_and_reports_the_real_time_figures(monke
     calls = []
 
     def fake_fly(config, **kw):
-        calls.append(kw)
+        calls.append({**kw, "sensor_model": config.sensor_model})
         return None, summary
 
     monkeypatch.setattr("slot_companion.evaluation.sitl_mission.fly", fake_fly)
     out = bench.run(load_config([]), ["daemon"])["daemon"]
     assert calls and calls[0]["scenario"] == "ellipse" and calls[0]["duration_s"] == realtime_bench.DAEMON_OFFBOARD_S
+    assert calls[0]["sensor_model"] == load_config([SITL_SENSOR_PATH]).sensor_model  # as `fly` flies it
     assert out["median_ms"] == 6.0 and out["p99_ms"] == 15.0 and out["n"] == 1600
     assert out["control_rate_hz"] == 80.0  # 1600 cycles in the 20 s that 2000 setpoints at 100 Hz took
     assert out["resent_pct"] == 1.5 and out["on_time_share"] == 0.81
     assert out["setpoint_interval_p99_ms"] == 15.5 and out["max_setpoint_gap_ms"] == 23.4
     assert out["loop_lag_p99_ms"] == 4.5 and out["mission"] == "completed"
     assert np.isfinite(out["control_rate_hz"])
+
+
+def test_the_fly_command_flies_the_sitls_calibrated_sensor_model_beneath_the_users_config(monkeypatch, tmp_path):
+    from slot_companion import cli
+
+    seen = []
+    monkeypatch.setattr("slot_companion.evaluation.sitl_mission.fly_command", lambda cfg, args: seen.append(cfg) or 0)
+    overlay = tmp_path / "mine.yaml"
+    overlay.write_text("ot_mpc:\n  w_p: 3.0\n")
+    assert cli.main(["fly", "--config", str(overlay)]) == 0
+    sitl = load_config([SITL_SENSOR_PATH]).sensor_model
+    assert seen[0].sensor_model == sitl and seen[0].sensor_model != load_config([]).sensor_model
+    assert seen[0].ot_mpc.w_p == 3.0
+    overlay.write_text("sensor_model:\n  e_rho: 0.01\n")  # the user's file is above it
+    assert cli.main(["fly", "--config", str(overlay)]) == 0 and seen[1].sensor_model.e_rho == 0.01

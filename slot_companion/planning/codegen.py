@@ -20,14 +20,15 @@ log = logging.getLogger(__name__)
 MAX_INSTRUCTIONS = 400_000
 
 
-def compile_cached(fn: ca.Function) -> tuple[ca.Function, bool, str]:
+def compile_cached(fn: ca.Function, instructions: int | None = None) -> tuple[ca.Function, bool, str]:
     """``fn`` compiled to C (-O1) once and cached on disk, keyed by a hash of the function.
 
-    Falls back to ``fn`` itself (with the reason) when it is larger than :data:`MAX_INSTRUCTIONS`, no compiler
-    is present or compilation fails.
+    Falls back to ``fn`` itself (with the reason) when it is larger than :data:`MAX_INSTRUCTIONS` (its own
+    count, or ``instructions`` for a function that calls others: an MX function counts its calls as one each),
+    no compiler is present or compilation fails.
     Cache directory: ``$SLOT_COMPANION_CACHE`` or ``~/.cache/slot-companion``.
     """
-    n = fn.n_instructions()
+    n = fn.n_instructions() if instructions is None else int(instructions)
     if n > MAX_INSTRUCTIONS:
         return fn, False, f"{fn.name()} has {n} instructions (> {MAX_INSTRUCTIONS}): too large to compile; uncompiled"
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")

@@ -219,82 +219,107 @@ class OtMpc:
         phi, phi_hess = _phi_and_convex_hessian(c.objective, s_vars, sc)
         phi_f = ca.Function("phi", [s_vars, C], [phi, phi_hess])
 
-        # Decision variables, stage-ordered for HPIPM's structure: [x0, u0, x1, u1, ..., x_N] with
-        # u_k = [a_k (3), sd_{k+1}, sz_{k+1}] (>= 0: slacks of the distance (m^2) and altitude (m) bands
-        # at stage k+1). Constraints per stage k: the gap x_{k+1} - F(x_k, u_k) (12 rows), then the bands
-        # at stage k+1 written on F(x_k, u_k) (4 rows), so each row involves only stage k (and x_{k+1}
-        # in the gap). x_0 is fixed by its bounds (set per solve).
-        X = [ca.SX.sym(f"x{k}", NX) for k in range(N + 1)]
-        U = [ca.SX.sym(f"u{k}", NU + NSLACK) for k in range(N)]
-        P_x0 = ca.SX.sym("p_x0", NX)
-        P_t = ca.SX.sym("p_t", 3, N + 1)
+        # One shooting stage k < N as a function, and the terminal stage N: the objective's terms on x_k
+        # (phi, the velocity cost and, from k = 1 on (``on``), the localizability term) and on u_k, their
+        # gradients and convexified Hessian blocks, and the stage's constraint rows with their Jacobians. The
+        # horizon maps the stage function, so that its compiled code holds one stage, not N.
+        nus = NU + NSLACK
+        xk, xk1, uk = ca.SX.sym("xk", NX), ca.SX.sym("xk1", NX), ca.SX.sym("uk", nus)
+        pta, ptb = ca.SX.sym("pta", 3), ca.SX.sym("ptb", 3)
         P_f = ca.SX.sym("p_f", 3)  # feature direction u_f (|u_f| <= 1)
+        on = ca.SX.sym("on")  # 1: the stage's x carries the localizability term (k >= 1)
         u_f_norm = ca.sqrt(ca.dot(P_f, P_f))
-        inf = np.inf
-        vmax, umax = np.array(c.v_max_m_s), np.array(c.u_max_m_s2)
-        self._umax = umax
-        w, lbw, ubw, hess_blocks = [], [], [], []
-        g, lbg, ubg = [], [], []
-        J = 0
-        for k in range(N + 1):
-            w.append(X[k])
-            if k == 0:
-                lbw += [0.0] * NX  # replaced by x0 per solve
-                ubw += [0.0] * NX
-            else:
-                lbw += [-inf, -inf, -inf, *(-vmax)] + [-inf] * 6
-                ubw += [inf, inf, inf, *vmax] + [inf] * 6
-            phi_k, hphi_k = phi_f(X[k][6:], C)
-            J += w_p_s * phi_k + ca.dot(w_v_s, X[k][3:6] ** 2)
+
+        def x_terms(x, pt, on_k):
+            phi_k, hphi_k = phi_f(x[6:], C)
+            jx = w_p_s * phi_k + ca.dot(w_v_s, x[3:6] ** 2)
             hx = ca.SX(NX, NX)  # structurally sparse
             hx[3:6, 3:6] = ca.diag(2 * w_v_s)
             hx[6:, 6:] = w_p_s * hphi_k
-            if k > 0:  # also with w_f = 0 (a parameter): one function for every w_f
-                e = P_t[:, k] - X[k][:3]
-                ne = ca.sqrt(ca.dot(e, e) + _FEATURE_EPS_M**2)
-                J += w_f_s * (u_f_norm - ca.dot(P_f, e) / ne)
-                hx[:3, :3] = w_f_s * u_f_norm * (ca.SX.eye(3) - e @ e.T / ne**2) / ne**2
-            hess_blocks.append(hx)
-            if k == N:
-                break
-            a_k, sd, sz = U[k][:NU], U[k][NU], U[k][NU + 1]
-            w.append(U[k])
-            lbw += [*(-umax), 0.0, 0.0]
-            ubw += [*umax, inf, inf]
-            J += ca.dot(w_u_s, a_k**2) + w_s * (sd + sd**2 + sz + sz**2)
-            hess_blocks.append(ca.diag(ca.vertcat(2 * w_u_s, 2 * w_s, 2 * w_s)))
-            x_next = F(X[k], a_k, P_t[:, k], P_t[:, k + 1], C)
-            rel = x_next[:3] - P_t[:, k + 1]
-            d2 = ca.dot(rel, rel)
-            g += [X[k + 1] - x_next, d2 + sd, d2 - sd, x_next[2] + sz, x_next[2] - sz]
+            e = pt - x[:3]
+            ne = ca.sqrt(ca.dot(e, e) + _FEATURE_EPS_M**2)
+            jx += on_k * w_f_s * (u_f_norm - ca.dot(P_f, e) / ne)
+            hx[:3, :3] = on_k * w_f_s * u_f_norm * (ca.SX.eye(3) - e @ e.T / ne**2) / ne**2
+            return jx, ca.gradient(jx, x), hx
+
+        jx, gx, hx = x_terms(xk, pta, on)
+        a_k, sd, sz = uk[:NU], uk[NU], uk[NU + 1]
+        ju = ca.dot(w_u_s, a_k**2) + w_s * (sd + sd**2 + sz + sz**2)
+        hu = ca.diag(ca.vertcat(2 * w_u_s, 2 * w_s, 2 * w_s))
+        x_next = F(xk, a_k, pta, ptb, C)
+        rel = x_next[:3] - ptb
+        d2 = ca.dot(rel, rel)
+        gk = ca.vertcat(xk1 - x_next, d2 + sd, d2 - sd, x_next[2] + sz, x_next[2] - sz)  # d(gk)/d(xk1) = [I; 0]
+        stage_fn = ca.Function(
+            "ot_mpc_stage", [xk, uk, xk1, pta, ptb, P_f, C, on],
+            [jx + ju, gx, ca.gradient(ju, uk), hx, hu, gk, ca.jacobian(gk, xk), ca.jacobian(gk, uk)],
+        )  # fmt: skip
+        jN, gN, hN = x_terms(xk, pta, 1.0)
+        term_fn = ca.Function("ot_mpc_terminal", [xk, pta, P_f, C], [jN, gN, hN])
+        ng_stage = NX + 4
+
+        # Bounds, in the variable order [x0, u0, x1, u1, ..., x_N] (u_k = [a_k (3), sd_{k+1}, sz_{k+1}], slacks
+        # >= 0 of the distance (m^2) and altitude (m) bands at stage k + 1); constraints per stage k: the gap
+        # x_{k+1} - F(x_k, u_k) (12 rows), then the bands at stage k + 1 written on F(x_k, u_k) (4 rows), so each
+        # row involves only stage k (and x_{k+1} in the gap): HPIPM's structure. x_0 is fixed by its bounds.
+        inf = np.inf
+        vmax, umax = np.array(c.v_max_m_s), np.array(c.u_max_m_s2)
+        self._umax = umax
+        lbw = [0.0] * NX  # x_0: replaced by x0 per solve
+        ubw = [0.0] * NX
+        lbg, ubg = [], []
+        for _ in range(N):
+            lbw += [*(-umax), 0.0, 0.0] + [-inf, -inf, -inf, *(-vmax)] + [-inf] * 6
+            ubw += [*umax, inf, inf] + [inf, inf, inf, *vmax] + [inf] * 6
             lbg += [0.0] * NX + [c.d_min_m**2, -inf, c.z_min_m, -inf]
             ubg += [0.0] * NX + [inf, c.d_max_m**2, inf, c.z_max_m]
-
-        wv = ca.vertcat(*w)
-        pv = ca.vertcat(P_x0, ca.vec(P_t), P_f, C)
-        gv = ca.vertcat(*g)
-        nw = int(wv.numel())
-        # objective-only convexified Hessian, block-diagonal in the variable order above
-        H = ca.diagcat(*hess_blocks) + _REG * ca.SX.eye(nw)
-
-        stage = NX + NU + NSLACK
+        stage = NX + nus
+        nw, ng = N * stage + NX, N * ng_stage
+        np_ = NX + 3 * (N + 1) + 3 + self._p_const.size  # p = [x0, vec(p_T) (3 x (N + 1)), u_f, C]
         self._idx_x = np.array([np.arange(k * stage, k * stage + NX) for k in range(N + 1)])
         self._idx_u = np.array([np.arange(k * stage + NX, k * stage + NX + NU) for k in range(N)])
         self._idx_s = np.array([k * stage + NX + NU for k in range(N)])  # distance slacks (m^2)
         self._idx_sz = self._idx_s + 1  # altitude slacks (m)
         self._lbw, self._ubw = np.array(lbw), np.array(ubw)
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        self._nw, self._ng = nw, int(gv.numel())
+        self._nw, self._ng = nw, ng
 
-        # Real-time iteration: one linearisation (objective gradient, constraints, their Jacobian and
-        # the convexified objective Hessian) and one structured QP (HPIPM) per call.
+        # Real-time iteration: one linearisation (objective gradient, constraints, their Jacobian and the
+        # convexified objective Hessian, block-diagonal) and one structured QP (HPIPM) per call.
+        wm, pm = ca.MX.sym("w", nw), ca.MX.sym("p", np_)
+        ws = ca.reshape(wm[: N * stage], stage, N)  # column k = [x_k; u_k]
+        xs_m, us_m, x_last = ws[:NX, :], ws[NX:, :], wm[N * stage :]
+        pt_m = ca.reshape(pm[NX : NX + 3 * (N + 1)], 3, N + 1)
+        pf_m, c_m = pm[NX + 3 * (N + 1) : NX + 3 * (N + 1) + 3], pm[NX + 3 * (N + 1) + 3 :]
+        _, gx_m, gu_m, hx_m, hu_m, g_m, jx_m, ju_m = stage_fn.map(N)(
+            xs_m, us_m, ca.horzcat(xs_m[:, 1:], x_last), pt_m[:, :N], pt_m[:, 1:], pf_m, c_m,
+            ca.DM([[0.0] + [1.0] * (N - 1)]),
+        )  # fmt: skip
+        _, gN_m, hN_m = term_fn(x_last, pt_m[:, N], pf_m, c_m)
+        e_next = ca.MX(ca.vertcat(ca.DM.eye(NX), ca.DM(4, NX)))  # d(gap)/d(x_{k+1}); the bands have none
+        rows = []
+        for k in range(N):
+            blocks = [jx_m[:, k * NX : (k + 1) * NX], ju_m[:, k * nus : (k + 1) * nus], e_next]
+            if k:
+                blocks.insert(0, ca.MX(ng_stage, k * stage))
+            if nw - (k + 1) * stage - NX:
+                blocks.append(ca.MX(ng_stage, nw - (k + 1) * stage - NX))
+            rows.append(ca.horzcat(*blocks))
+        hess_blocks = []
+        for k in range(N):
+            hess_blocks += [hx_m[:, k * NX : (k + 1) * NX], hu_m[:, k * nus : (k + 1) * nus]]
+        H = ca.diagcat(*hess_blocks, hN_m) + _REG * ca.MX.eye(nw)
         self._lin = ca.Function(
-            "ot_mpc_lin", [wv, pv], [ca.gradient(J, wv), gv, ca.jacobian(gv, wv), H],
+            "ot_mpc_lin", [wm, pm],
+            [ca.vertcat(ca.vec(ca.vertcat(gx_m, gu_m)), gN_m), ca.vec(g_m), ca.vertcat(*rows), H],
             ["w", "p"], ["grad_f", "g", "jac_g", "hess"],
-        )
+        )  # fmt: skip
         self.codegen_used, self.codegen_message = False, "codegen off"
         if c.codegen:
-            self._lin, self.codegen_used, self.codegen_message = compile_cached(self._lin)
+            size = stage_fn.n_instructions() + term_fn.n_instructions() + self._lin.n_instructions()
+            self._lin, self.codegen_used, self.codegen_message = compile_cached(self._lin, size)
+            if self.codegen_used:  # the warm start's roll-out too (its RK4 substeps are as many)
+                self._rollout = compile_cached(self._rollout, F.n_instructions() + self._rollout.n_instructions())[0]
         qp_opts = {
             "error_on_fail": False, "print_time": False,
             "N": N, "nx": [NX] * (N + 1), "nu": [NU + NSLACK] * N + [0], "ng": [4] * N + [0],
@@ -303,15 +328,25 @@ class OtMpc:
                 "res_g_max": 1e-6, "res_b_max": 1e-6, "res_d_max": 1e-6, "res_m_max": 1e-6,
             },
         }
-        self._qp = ca.conic("ot_mpc_qp", "hpipm", {"h": H.sparsity(), "a": self._lin.sparsity_out("jac_g")}, qp_opts)
+        self._qp = ca.conic("ot_mpc_qp", "hpipm", {"h": self._lin.sparsity_out("hess"),
+                                                   "a": self._lin.sparsity_out("jac_g")}, qp_opts)  # fmt: skip
         self._nlp = None
-        if self.mode == "converge":
-            lam_f = ca.SX.sym("lam_f")
-            lam_g = ca.SX.sym("lam_g", int(gv.numel()))
-            hess_lag = ca.Function("hess_lag", [wv, pv, lam_f, lam_g], [lam_f * H], ["x", "p", "lam_f", "lam_g"],
-                                   ["hess_gamma_x_x"])
+        if self.mode == "converge":  # the same stages, inlined, for CasADi's SQP
+            X = [ca.SX.sym(f"x{k}", NX) for k in range(N + 1)]
+            U = [ca.SX.sym(f"u{k}", nus) for k in range(N)]
+            P_x0, P_t, P_fs, Cs = ca.SX.sym("p_x0", NX), ca.SX.sym("p_t", 3, N + 1), ca.SX.sym("p_f", 3), ca.SX.sym(
+                "c", self._p_const.size)  # fmt: skip
+            J, g = term_fn(X[N], P_t[:, N], P_fs, Cs)[0], []
+            for k in range(N):
+                out = stage_fn(X[k], U[k], X[k + 1], P_t[:, k], P_t[:, k + 1], P_fs, Cs, 1.0 if k else 0.0)
+                J, g = J + out[0], [*g, out[5]]
+            wv = ca.vertcat(*[v for k in range(N) for v in (X[k], U[k])], X[N])
+            pv = ca.vertcat(P_x0, ca.vec(P_t), P_fs, Cs)
+            lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
+            hess_lag = ca.Function("hess_lag", [wm, pm, lam_f, lam_g], [lam_f * H],
+                                   ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])  # fmt: skip
             self._nlp = ca.nlpsol(
-                "ot_mpc", "sqpmethod", {"x": wv, "p": pv, "f": J, "g": gv},
+                "ot_mpc", "sqpmethod", {"x": wv, "p": pv, "f": J, "g": ca.vertcat(*g)},
                 {
                     "qpsol": "hpipm", "qpsol_options": qp_opts,
                     "hess_lag": hess_lag, "max_iter": c.max_iter, "tol_pr": 1e-6, "tol_du": 1e-4,
