@@ -41,7 +41,7 @@ sensor_model:                     # V = R_beta diag(rho^-2 e_rho, rho^-1 e_beta,
   # and bearing stds of the objective check in the project's references (range std 0.2 r, lateral std
   # 0.02 sqrt(r)): range much less precise than bearing, as on a real RGB-D camera, and the planners'
   # thresholds (view_planner.trace_min, w_t) are tuned to them. NOT the SITL camera's error: every SITL
-  # `eval` flight applies slot_companion/config/sitl_sensor.yaml instead, measured by `slot-companion eval
+  # `eval` and `fly` flight applies slot_companion/config/sitl_sensor.yaml instead, measured by `slot-companion eval
   # calibrate` on the lab scenarios' L515-like camera with the autopilot's attitude error (e_rho ~2e-6,
   # e_beta ~3e-4: range far more precise than bearing). config/sensor_sitl.yaml and
   # sensor_sitl_colour.yaml hold the legacy (error-free) SITL camera's detector noise. On a real vehicle,

@@ -15,8 +15,9 @@ import casadi as ca
 
 log = logging.getLogger(__name__)
 
-#: functions larger than this are not compiled: gcc -O1 took 16 s on OT-MPC's linearisation of 155k instructions
-#: (the default configuration) and 4.3 min on its 843k (the SITL's measured sensor model, 10 RK4 substeps), 2026-12-21
+#: functions larger than this are not compiled: gcc -O1 took 16 s on OT-MPC's whole-horizon linearisation of 155k
+#: instructions (the default configuration) and 4.3 min on its 843k (the SITL's measured sensor model, 10 RK4
+#: substeps), 2026-12-21; its stage-mapped one compiles in 2 s and 37 s (2026-12-22)
 MAX_INSTRUCTIONS = 400_000
 
 

@@ -37,8 +37,9 @@ structure. ``mode: rti`` takes one full SQP step per call (real-time iteration) 
 objective-only Hessian (Gauss-Newton-like; convexified: for a_optimal the Hessian of log g drops the
 negative rank-1 part -grad g grad g^T / g^2), warm-started from the previous controls shifted by the
 time since the previous call and rolled out from the current state; ``mode: converge`` iterates the
-same SQP with line search to convergence (``max_iter``), for reference. ``codegen: true`` compiles
-the linearisation to C once (cached on disk, keyed by a hash of the function) and falls back to the
+same SQP with line search to convergence (``max_iter``), for reference. The linearisation maps one stage's
+function over the horizon (its code holds one stage, not N). ``codegen: true`` compiles it and the warm
+start's roll-out to C once (cached on disk, keyed by a hash of the function) and falls back to the
 uncompiled function when no compiler is present or compilation fails. The weights, the sensor model, q,
 the information rate and the state scaling are a parameter of the functions (``_p_const``), not built in,
 so that one compiled file serves every tuning of them.
