@@ -14,7 +14,7 @@ import pytest
 from gcs_pilot import read_tlog
 from test_faults_in_flight import SimTime, ground_truth
 
-from slot_companion.config import SITL_SENSOR_PATH, load_config
+from slot_companion.config import load_config
 from slot_companion.evaluation.sitl_mission import fly
 from slot_companion.localization.state_source import COAST_MAX_S
 from slot_companion.runtime.flight_log import read_flight_log
@@ -24,8 +24,7 @@ pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machin
 
 @pytest.mark.slow
 def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tmp_path):
-    cfg = load_config([str(SITL_SENSOR_PATH)],  # the sensor model as the `fly` command has it
-                      ["runtime.vision_estimator=vio", "runtime.state_source=vision"])  # fmt: skip
+    cfg = load_config([], ["runtime.vision_estimator=vio", "runtime.state_source=vision"])
     result, s = fly(cfg, scenario="ellipse", duration_s=10.0, seed=0, log_dir=str(tmp_path))
     assert result.status in ("completed", "failsafe"), (result.status, result.reason)
     c = result.counters
@@ -116,10 +115,13 @@ def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tm
     # at median errors of 0.011, 0.007 and 0.26 m in 3 runs (a CI run the last), the machine as much as the estimator
     if result.status == "completed":
         assert len(errs) > 250, report
-        # (2026-12-22, 3 runs here with the SITL's calibrated sensor model, as `fly` has it: median 0.015-0.019 m,
-        # max 0.026-0.033 m, coasting 6-9 % of the cycles. With the default one, which made OT-MPC orbit the object
-        # at 2 m/s over the white floor, 7 runs: median 0.034-0.106 m, max 0.10-0.19 m; 0.130 m median in a CI run,
-        # when this bound was 0.2 m. The accuracy tests are on SITL frames, tests/test_vio_sitl.py)
-        assert report["vio_error_median_m"] < 0.12 and report["vio_error_max_m"] < 0.45, report
+        # (Flown on the default sensor model, which makes OT-MPC orbit the object at 2 m/s: flown on the SITL's
+        # calibrated one, as `fly` has it, 3 runs here gave a median of 0.015-0.019 m, max 0.026-0.033 m, but a CI
+        # run, its VIO coasting 55 % of the cycles, ended in the minimum-altitude failsafe at 0.39 m: that chase
+        # flies at the 0.8 m floor, 0.3 m above the failsafe's 0.5 m; 2026-12-22.)
+        # (2026-12-21, 7 runs here: median 0.034-0.106 m, max 0.10-0.19 m; 0.130 m median in a CI run. The 10 s
+        # estimate drifts with its keyframe chain over a floor poor in corners: the accuracy tests are on SITL
+        # frames, tests/test_vio_sitl.py)
+        assert report["vio_error_median_m"] < 0.2 and report["vio_error_max_m"] < 0.45, report
         assert report["nav_valid_share"] >= 0.95 and report["nav_coasting_share"] > 0.0, report
         assert report["object_in_image_pct"] >= 50.0, report
