@@ -285,9 +285,12 @@ async def test_timesync_from_another_sender_does_not_move_the_clock_offset():
         await _until(lambda: link.autopilot.heartbeats == 2)  # fence: everything above was handled
         assert link.clock_offset_s == pytest.approx(5.0, abs=0.01)
         assert not any(m.ts1 == 777 for m in peer.of_type("TIMESYNC"))  # only the autopilot's are answered
-        # the same reply from the autopilot is taken: the test above can fail
-        ts1 = link._now_ns()
-        peer.mav.send(mav.MAVLink_timesync_message(ts1 + 100_000_000_000, ts1))
+        # the same reply from the autopilot is taken: the test above can fail. The link keeps the shortest round
+        # trip of its last 8 samples, so 8 replies replace the earlier ones, however slow the machine is (one
+        # reply lost to an earlier, shorter round trip in a loaded CI run)
+        for _ in range(8):
+            ts1 = link._now_ns()
+            peer.mav.send(mav.MAVLink_timesync_message(ts1 + 100_000_000_000, ts1))
         await _until(lambda: link.clock_offset_s > 50.0)
 
 
