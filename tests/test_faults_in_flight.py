@@ -890,7 +890,10 @@ LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (the load ends ~15 s in; leavin
 # to spare without it. On a 2-3x slower CI machine (2026-12-21) the 100 Hz loop was overloaded from its first second
 # and never left it (the clearing check failed in every run); at 50 Hz there a run entered and left overload twice
 # before the load, was overloaded all through the load and gave it up 1.69 s after it.
-LOAD_SET = ("runtime.control_rate_hz=50",)
+# The control threads unpinned (runtime.control_cpus []): pinned to their own core, two busy processes per core
+# did not overload the loop at all (2026-12-22: 0 overloaded ticks, 19-22 of 1223-1230 cycles late, in a CI run
+# and a run here), so the overload path this flight is about would go untested.
+LOAD_SET = ("runtime.control_rate_hz=50", "runtime.control_cpus=[]")
 
 
 def _load_script(clock: GcsClock, stop: threading.Event, seen: dict) -> None:
