@@ -12,9 +12,9 @@ Three flights of < 60 s wall each:
   forced persistent solver failures each end tracking; the companion holds (or leaves the vehicle to the
   autopilot), and tracks again only after the pilot (``tests/gcs_pilot.py``) selects OFFBOARD again; a one-way
   telemetry loss ends it in a hold that still reaches the autopilot.
-- load: two busy processes per core for 8 s of an ``auto`` flight; the companion sees the overload in its own
-  timing, sheds perception frames and view plans without flapping, gives that up after the load, and the stream
-  holds its bounds.
+- load: busy processes on the control threads' core for 8 s of an ``auto`` flight; the companion sees the overload
+  in its own timing, sheds perception frames and view plans without flapping, gives that up after the load, and
+  the stream holds its bounds.
 
 Times: ``sim`` is the SITL's simulated clock (the faults' and the ground truth's); tlog records carry the wall
 clock and are mapped to sim time through the autopilot's time stamps (``SimTime``). The machine is a loaded
@@ -884,26 +884,31 @@ LOAD_ON_SIM_S = 9.0  # sim s: busy processes (other software on the onboard comp
 # ... for this many wall seconds: the mission's duration counts the companion's (wall) clock, and the SITL's clock slips
 # under load (a CI run, 2026-12-21: 25 s of tracking were 16.2 sim s, so a load until sim 19 s outlasted the landing)
 LOAD_WALL_S = 8.0
-LOAD_PER_CORE = 2  # busy processes per core (one per core did not overload a 2-core machine in 1 of 5 runs, 2026-12-21)
 LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (the load ends ~15 s in; leaving overload takes 2-8 windows), then land
 # The control loop at 50 Hz in this flight: the load must be what overloads the computer, so the flight needs capacity
 # to spare without it. On a 2-3x slower CI machine (2026-12-21) the 100 Hz loop was overloaded from its first second
 # and never left it (the clearing check failed in every run); at 50 Hz there a run entered and left overload twice
 # before the load, was overloaded all through the load and gave it up 1.69 s after it.
-# The control threads unpinned (runtime.control_cpus []): pinned to their own core, two busy processes per core
-# did not overload the loop at all (2026-12-22: 0 overloaded ticks, 19-22 of 1223-1230 cycles late, in a CI run
-# and a run here), so the overload path this flight is about would go untested.
-LOAD_SET = ("runtime.control_rate_hz=50", "runtime.control_cpus=[]")
+LOAD_SET = ("runtime.control_rate_hz=50",)
+# The busy processes run on the control threads' core (runtime.control_cpus, [0] by default): other software that
+# lands there, as the OS may put it on any core the control threads are not isolated from. Spread over the cores
+# instead, two per core did not overload the loop in a CI run (2026-12-22), pinned or not (0 overloaded ticks, 17-22
+# of 1223-1247 cycles late): the scheduler favours the control threads, which sleep most of a period, over busy
+# ones on a core of their own. On the control core, one run each here (2-core machine, 2026-12-22, 50 Hz): 4
+# processes cut the control cycles to 29 a second, 8 to 16.9, 12 to 4.4 (the stream at 98.6 / 79.1 / 52.4 Hz;
+# 396 stale holds with 12); each entered overload 0.57-0.91 s after the load. 8: a third of the ticks ran (a
+# machine about 1.5x as fast would run half, the threshold), and the object stayed in view (4 % of it with 12).
+LOAD_ON_CONTROL_CORE = 8
 
 
-def _load_script(clock: GcsClock, stop: threading.Event, seen: dict) -> None:
-    """A thread: at LOAD_ON_SIM_S start LOAD_PER_CORE ``while True: pass`` processes per core, LOAD_WALL_S later
-    kill them."""
+def _load_script(clock: GcsClock, stop: threading.Event, seen: dict, cpus: set[int]) -> None:
+    """A thread: at LOAD_ON_SIM_S start LOAD_ON_CONTROL_CORE ``while True: pass`` processes on ``cpus``, LOAD_WALL_S
+    later kill them."""
     while clock.sim_s < LOAD_ON_SIM_S and not stop.is_set():
         time.sleep(0.01)
-    n = LOAD_PER_CORE * (os.cpu_count() or 1)
-    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
-    seen["load_on_sim_s"], t_on = clock.sim_s, time.monotonic()
+    burn = f"import os\nos.sched_setaffinity(0, {sorted(cpus)})\nwhile True: pass"
+    burners = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(LOAD_ON_CONTROL_CORE)]
+    seen["load_on_sim_s"], seen["load_cpus"], t_on = clock.sim_s, sorted(cpus), time.monotonic()
     try:
         while time.monotonic() - t_on < LOAD_WALL_S and not stop.is_set():
             time.sleep(0.01)
@@ -916,14 +921,17 @@ def _load_script(clock: GcsClock, stop: threading.Event, seen: dict) -> None:
 
 @pytest.mark.slow
 @pytest.mark.asyncio
-async def test_a_busy_process_per_core_sheds_perception_and_views_and_the_stream_holds(tmp_path):
+async def test_busy_processes_on_the_control_core_shed_perception_and_views_and_the_stream_holds(tmp_path):
+    from slot_companion.runtime.cpu_scheduling import split_cpus
     from slot_companion.runtime.service import serve
     from slot_companion.runtime.streamer import RESEND_PERIODS
 
     cfg = load_config([], [*FLIGHT_SET, f"runtime.state_dir={tmp_path}", *LOAD_SET])
     sitl = start_sitl(tmp_path, duration_s=90.0)
     clock, stop, seen = GcsClock(sitl.gcs_port), threading.Event(), {}
-    loader = threading.Thread(target=_load_script, args=(clock, stop, seen), daemon=True)
+    split = split_cpus(cfg.runtime.control_cpus)  # the control threads' CPUs; all of them when not pinned
+    control = split[0] if isinstance(split, tuple) else os.sched_getaffinity(0)
+    loader = threading.Thread(target=_load_script, args=(clock, stop, seen, control), daemon=True)
     loader.start()
     try:
         result, log_path = await serve(
