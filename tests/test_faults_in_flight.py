@@ -889,26 +889,34 @@ LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (the load ends ~15 s in; leavin
 # to spare without it. On a 2-3x slower CI machine (2026-12-21) the 100 Hz loop was overloaded from its first second
 # and never left it (the clearing check failed in every run); at 50 Hz there a run entered and left overload twice
 # before the load, was overloaded all through the load and gave it up 1.69 s after it.
-LOAD_SET = ("runtime.control_rate_hz=50",)
-# The busy processes run on the control threads' core (runtime.control_cpus, [0] by default): other software that
-# lands there, as the OS may put it on any core the control threads are not isolated from. Spread over the cores
-# instead, two per core did not overload the loop in a CI run (2026-12-22), pinned or not (0 overloaded ticks, 17-22
-# of 1223-1247 cycles late): the scheduler favours the control threads, which sleep most of a period, over busy
-# ones on a core of their own. On the control core, one run each here (2-core machine, 2026-12-22, 50 Hz): 4
-# processes cut the control cycles to 29 a second, 8 to 16.9, 12 to 4.4 (the stream at 98.6 / 79.1 / 52.4 Hz;
-# 396 stale holds with 12); each entered overload 0.57-0.91 s after the load. 8: a third of the ticks ran (a
-# machine about 1.5x as fast would run half, the threshold), and the object stayed in view (4 % of it with 12).
-LOAD_ON_CONTROL_CORE = 8
+# Two loads, one flight each:
+# - "per_core": one busy process per core (issue 14's load: other software on the onboard computer), the loop at
+#   its 100 Hz. Pinned (runtime.control_cpus [0], the default), the loop need not be overloaded by it (two per core
+#   were not, 2026-12-22); whatever the loop's state, the stream holds and the degradation is the defined one.
+# - "control_core": busy processes on the control threads' core: other software that lands there, as the OS may
+#   put it on any core the control threads are not isolated from. This one must overload the loop. Spread over the
+#   cores, two per core did not overload it in a CI run (2026-12-22), pinned or not (0 overloaded ticks, 17-22 of
+#   1223-1247 cycles late): the scheduler favours the control threads, which sleep most of a period, over busy ones
+#   on a core of their own. On the control core, one run each here (2-core machine, 2026-12-22, 50 Hz): 4 processes
+#   cut the control cycles to 29 a second, 8 to 16.9 and 10.7 (2 runs), 12 to 4.4 (the stream at 98.6 / 79.1-81.4 /
+#   52.4 Hz; 396 stale holds with 12); each entered overload 0.57-0.91 s after the load. 8: a third of the ticks
+#   ran or fewer (a machine about 1.5x as fast would run half, the threshold), and the object stayed in view 89-100 %
+#   of the load (26 % with 12). The loop at 50 Hz in this flight: the load must be what overloads the computer, so
+#   the flight needs capacity to spare without it. On a 2-3x slower CI machine (2026-12-21) the 100 Hz loop was
+#   overloaded from its first second and never left it (the clearing check failed in every run); at 50 Hz there a
+#   run entered and left overload twice before the load, was overloaded all through the load and gave it up 1.69 s
+#   after it.
+LOADS = {"per_core": ((), None), "control_core": (("runtime.control_rate_hz=50",), 8)}  # (--set, processes)
 
 
-def _load_script(clock: GcsClock, stop: threading.Event, seen: dict, cpus: set[int]) -> None:
-    """A thread: at LOAD_ON_SIM_S start LOAD_ON_CONTROL_CORE ``while True: pass`` processes on ``cpus``, LOAD_WALL_S
-    later kill them."""
+def _load_script(clock: GcsClock, stop: threading.Event, seen: dict, cpus: list[set[int]]) -> None:
+    """A thread: at LOAD_ON_SIM_S start a ``while True: pass`` process on each of ``cpus``, LOAD_WALL_S later kill
+    them."""
     while clock.sim_s < LOAD_ON_SIM_S and not stop.is_set():
         time.sleep(0.01)
-    burn = f"import os\nos.sched_setaffinity(0, {sorted(cpus)})\nwhile True: pass"
-    burners = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(LOAD_ON_CONTROL_CORE)]
-    seen["load_on_sim_s"], seen["load_cpus"], t_on = clock.sim_s, sorted(cpus), time.monotonic()
+    burn = "import os\nos.sched_setaffinity(0, {})\nwhile True: pass"
+    burners = [subprocess.Popen([sys.executable, "-c", burn.format(sorted(c))]) for c in cpus]
+    seen["load_on_sim_s"], seen["load_cpus"], t_on = clock.sim_s, [sorted(c) for c in cpus], time.monotonic()
     try:
         while time.monotonic() - t_on < LOAD_WALL_S and not stop.is_set():
             time.sleep(0.01)
@@ -921,17 +929,20 @@ def _load_script(clock: GcsClock, stop: threading.Event, seen: dict, cpus: set[i
 
 @pytest.mark.slow
 @pytest.mark.asyncio
-async def test_busy_processes_on_the_control_core_shed_perception_and_views_and_the_stream_holds(tmp_path):
+@pytest.mark.parametrize("load", LOADS)
+async def test_busy_processes_the_overload_is_shed_and_given_up_and_the_stream_holds(tmp_path, load):
     from slot_companion.runtime.cpu_scheduling import split_cpus
     from slot_companion.runtime.service import serve
     from slot_companion.runtime.streamer import RESEND_PERIODS
 
-    cfg = load_config([], [*FLIGHT_SET, f"runtime.state_dir={tmp_path}", *LOAD_SET])
+    sets, n_control = LOADS[load]
+    cfg = load_config([], [*FLIGHT_SET, f"runtime.state_dir={tmp_path}", *sets])
     sitl = start_sitl(tmp_path, duration_s=90.0)
     clock, stop, seen = GcsClock(sitl.gcs_port), threading.Event(), {}
     split = split_cpus(cfg.runtime.control_cpus)  # the control threads' CPUs; all of them when not pinned
     control = split[0] if isinstance(split, tuple) else os.sched_getaffinity(0)
-    loader = threading.Thread(target=_load_script, args=(clock, stop, seen, control), daemon=True)
+    cpus = [{c} for c in sorted(os.sched_getaffinity(0))] if n_control is None else [control] * n_control
+    loader = threading.Thread(target=_load_script, args=(clock, stop, seen, cpus), daemon=True)
     loader.start()
     try:
         result, log_path = await serve(
@@ -965,34 +976,40 @@ async def test_busy_processes_on_the_control_core_shed_perception_and_views_and_
             marks = sorted([(x, True) for x in ov] + [(x, False) for x in cleared])
             return bool([m for x, m in marks if x <= t]) and [m for x, m in marks if x <= t][-1]
 
-        # overloaded soon after the load starts (the window needs 1 s of ticks; the SITL's clock slips under load;
-        # measured 0.7-2.4 s after it, 2-core machine, 2026-12-21, 4 runs), or already when it starts: two CI runs
-        # (2026-12-22) were on a machine overloaded without the load, one entered at 8.05 s for a load at 9.0 s ...
-        after = 0.0 if overloaded_at(on) else min((t - on for t in ov if t > on), default=float("inf"))
-        report["overloaded_after_load_s"] = round(after, 2)
-        assert after <= 3.5, report
-        # ... and it does not flap: what shedding absorbs may leave it under the load, and a relapse doubles the
-        # dwell (runtime.overload.max_leave_windows; tests/test_overload.py), so at most one more entry while the
-        # load runs. Measured (2-core machine, 2026-12-21): with the doubling 1 or 3 transitions in 8 s of load,
-        # the load's share overloaded 0.67-1.0 (3 runs); without it 1-3 in 8-10 s, 0.28-1.0 (5 runs)
-        report["transitions_under_load"] = sum(on < t < off for t in [*ov, *cleared])
-        assert report["transitions_under_load"] <= 3, report
         under = [overloaded_at(t) for t in np.arange(on + 2.0, off, 0.1)]
         report["overloaded_share_of_load"] = round(float(np.mean(under)), 3)  # reported
-        assert c["frames_shed"] > 0, report
-        # given up after the load (measured 1.27-1.34 s after it on a quiet machine with leave_windows 2, 0.7-0.9 s
-        # with 1; 4.5 s, with 1, in a CI run whose machine was near the threshold without the load: it was
-        # overloaded at 2.8-6.8 s and 7.8 s before the load too)
-        # (or already under it, when shedding absorbed the load); a relapse's dwell makes it up to 4 s
-        assert not overloaded_at(t_land), report
-        if overloaded_at(off):
-            report["overload_given_up_after_load_s"] = round(min(t for t in cleared if t > off) - off, 2)
+        report["transitions_under_load"] = sum(on < t < off for t in [*ov, *cleared])
+        if ov:  # the defined degradation: frames shed (view plans and OT-MPC solves: tests/test_overload.py)
+            assert c["frames_shed"] > 0, report
+        if load == "control_core":
+            # overloaded soon after the load starts (the window needs 1 s of ticks; the SITL's clock slips under load;
+            # measured 0.7-2.4 s after it, 2-core machine, 2026-12-21, 4 runs), or already when it starts: two CI runs
+            # (2026-12-22) were on a machine overloaded without the load, one entered at 8.05 s for a load at 9.0 s ...
+            after = 0.0 if overloaded_at(on) else min((t - on for t in ov if t > on), default=float("inf"))
+            report["overloaded_after_load_s"] = round(after, 2)
+            assert after <= 3.5, report
+            # ... and it does not flap: what shedding absorbs may leave it under the load, and a relapse doubles the
+            # dwell (runtime.overload.max_leave_windows; tests/test_overload.py), so at most one more entry while the
+            # load runs. Measured (2-core machine, 2026-12-21): with the doubling 1 or 3 transitions in 8 s of load,
+            # the load's share overloaded 0.67-1.0 (3 runs); without it 1-3 in 8-10 s, 0.28-1.0 (5 runs)
+            assert report["transitions_under_load"] <= 3, report
+            # given up after the load (measured 1.27-1.34 s after it on a quiet machine with leave_windows 2, 0.7-0.9 s
+            # with 1; 4.5 s, with 1, in a CI run whose machine was near the threshold without the load: it was
+            # overloaded at 2.8-6.8 s and 7.8 s before the load too)
+            # (or already under it, when shedding absorbed the load); a relapse's dwell makes it up to 4 s
+            assert not overloaded_at(t_land), report
+            if overloaded_at(off):
+                report["overload_given_up_after_load_s"] = round(min(t for t in cleared if t > off) - off, 2)
         # the stream: its rate under load, and no tracking setpoint on the wire longer than the re-send bound
         out = [(float(t), m) for t, d, m in f.recs if d == "out" and m.get_type() in (
             "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED")]  # fmt: skip
         t_out = f.sim(np.asarray([t for t, _ in out]))
         n_load = int(np.sum((t_out >= on) & (t_out < off)))
         report["setpoint_rate_under_load_hz"] = round(n_load / (off - on), 1)
+        if load == "per_core":  # measured 99.5-100 Hz (2 runs, 2026-12-22); 84.5 Hz on a 2-3x slower machine, at
+            # 50 Hz beside two busy processes per core (2026-12-21); the control core's load starves the event loop
+            # too (79.1-81.4 Hz): reported
+            assert report["setpoint_rate_under_load_hz"] >= 80.0, report
         report["object_in_image_under_load"] = round(f.in_image(on, off), 3)  # reported: the load's cost
         report["object_in_image_before_load"] = round(f.in_image(t_off + 2.0, on), 3)
         report["cycles_per_s_under_load"] = round(float(np.sum((f.cycle_t >= on) & (f.cycle_t < off))) / (off - on), 1)
