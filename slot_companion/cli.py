@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from . import __version__
-from .config import SITL_SENSOR_PATH, Config, ConfigError, load_config
+from .config import Config, ConfigError, load_config, sitl_config_files
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -57,8 +57,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from .evaluation import bench
 
     config = config_from_args(args)
+    sitl_config = load_config(sitl_config_files(args.config), args.overrides)  # the entries that fly the SITL
     try:
-        result = bench.run(config, args.only, seed=args.seed)
+        result = bench.run(config, args.only, seed=args.seed, sitl_config=sitl_config)
     except KeyError as exc:
         print(f"error: {exc.args[0]}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -134,7 +135,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     """The SITL mission, flown with the SITL's calibrated sensor model beneath ``--config`` (as ``eval``)."""
     from .evaluation.sitl_mission import fly_command
 
-    return fly_command(load_config([str(SITL_SENSOR_PATH), *args.config], args.overrides), args)
+    return fly_command(load_config(sitl_config_files(args.config), args.overrides), args)
 
 
 #: subcommand -> (help, argument adder, handler); later modules add theirs here.

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from slot_companion.config import SITL_SENSOR_PATH, load_config
+from slot_companion.config import SITL_SENSOR_PATH, load_config, sitl_config_files
 from slot_companion.evaluation import bench, realtime_bench
 
 
@@ -25,7 +25,7 @@ def test_the_daemon_entry_flies_the_sitl_and_reports_the_real_time_figures(monke
         return None, summary
 
     monkeypatch.setattr("slot_companion.evaluation.sitl_mission.fly", fake_fly)
-    out = bench.run(load_config([]), ["daemon"])["daemon"]
+    out = bench.run(load_config([]), ["daemon"], sitl_config=load_config(sitl_config_files()))["daemon"]
     assert calls and calls[0]["scenario"] == "ellipse" and calls[0]["duration_s"] == realtime_bench.DAEMON_OFFBOARD_S
     assert calls[0]["sensor_model"] == load_config([SITL_SENSOR_PATH]).sensor_model  # as `fly` flies it
     assert out["median_ms"] == 6.0 and out["p99_ms"] == 15.0 and out["n"] == 1600
@@ -49,3 +49,20 @@ def test_the_fly_command_flies_the_sitls_calibrated_sensor_model_beneath_the_use
     assert seen[0].ot_mpc.w_p == 3.0
     overlay.write_text("sensor_model:\n  e_rho: 0.01\n")  # the user's file is above it
     assert cli.main(["fly", "--config", str(overlay)]) == 0 and seen[1].sensor_model.e_rho == 0.01
+
+
+def test_the_bench_command_flies_its_daemon_entry_on_the_sitl_layering_and_the_others_on_the_users(monkeypatch):
+    """``bench --only daemon``: the SITL's sensor model beneath ``--config`` and ``--set`` (as ``fly``); before, it was
+    copied over them, so ``--set sensor_model...`` did not reach the flight. The other entries: the user's config."""
+    from slot_companion import cli
+
+    seen = {}
+    monkeypatch.setattr(bench, "ENTRIES", {"daemon": "x:daemon", "cycle": "x:cycle"})
+    monkeypatch.setattr(bench.importlib, "import_module", lambda name: type("M", (), {
+        "daemon": staticmethod(lambda cfg, rng: seen.setdefault("daemon", cfg) and {}),
+        "cycle": staticmethod(lambda cfg, rng: seen.setdefault("cycle", cfg) and {})}))  # fmt: skip
+    assert cli.main(["bench", "--only", "daemon", "--only", "cycle", "--set", "sensor_model.e_beta=0.001"]) == 0
+    sitl = load_config([SITL_SENSOR_PATH]).sensor_model
+    assert seen["daemon"].sensor_model.e_rho == sitl.e_rho and seen["daemon"].sensor_model.e_beta == 0.001
+    assert seen["cycle"].sensor_model.e_rho == load_config([]).sensor_model.e_rho != sitl.e_rho
+    assert seen["cycle"].sensor_model.e_beta == 0.001

@@ -21,6 +21,12 @@ DEFAULT_CONFIG_PATH = Path(__file__).with_name("default.yaml")
 SITL_SENSOR_PATH = Path(__file__).with_name("sitl_sensor.yaml")
 
 
+def sitl_config_files(paths: Iterable[str | Path] = ()) -> list[str]:
+    """The YAML files of a flight of the bundled SITL (``fly``, ``eval``, ``bench --only daemon``): the SITL's
+    calibrated sensor model beneath the user's ``paths`` (theirs win)."""
+    return [str(SITL_SENSOR_PATH), *(str(p) for p in paths)]
+
+
 class ConfigError(ValueError):
     """Invalid configuration; ``str(err)`` is a one-line operator message: line breaks (a YAML parser's
     position lines) become spaces, other unprintable characters (in a key, say) are escaped."""

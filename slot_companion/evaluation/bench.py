@@ -40,8 +40,13 @@ def timed(fn: Callable[[], object]) -> tuple[object, float]:
     return out, time.perf_counter() - t0
 
 
-def run(config: Config, names: Iterable[str] | None = None, seed: int = 0) -> dict:
-    """Run the named entries (all by default); an entry that raises reports its error."""
+#: entries that fly the bundled SITL: they get its configuration (``run``'s ``sitl_config``)
+SITL_FLIGHTS = frozenset({"daemon"})
+
+
+def run(config: Config, names: Iterable[str] | None = None, seed: int = 0, sitl_config: Config | None = None) -> dict:
+    """Run the named entries (all by default) on ``config``, those in :data:`SITL_FLIGHTS` on ``sitl_config``
+    (``config`` when None); an entry that raises reports its error."""
     selected = list(names) if names else list(ENTRIES)
     unknown = [n for n in selected if n not in ENTRIES]
     if unknown:
@@ -51,7 +56,8 @@ def run(config: Config, names: Iterable[str] | None = None, seed: int = 0) -> di
         module, _, func = ENTRIES[name].partition(":")
         try:
             entry = getattr(importlib.import_module(module), func)
-            out[name] = entry(config, np.random.default_rng(seed))
+            cfg = sitl_config if name in SITL_FLIGHTS and sitl_config is not None else config
+            out[name] = entry(cfg, np.random.default_rng(seed))
         except Exception as exc:  # report, keep benchmarking the others
             out[name] = {"error": f"{type(exc).__name__}: {exc}"}
     return out

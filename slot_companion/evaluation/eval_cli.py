@@ -16,7 +16,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from ..config import SITL_SENSOR_PATH, ConfigError, load_config
+from ..config import ConfigError, load_config, sitl_config_files
 from . import experiments as ex
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
@@ -118,7 +118,7 @@ def _err(msg: str) -> int:
 
 
 def _config_files(args) -> tuple[str, ...]:
-    return (str(SITL_SENSOR_PATH), *args.config)
+    return tuple(sitl_config_files(args.config))
 
 
 def cmd_eval(args, command_line: str) -> int:

@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from ..config import SITL_SENSOR_PATH, Config, read_yaml_mapping
+from ..config import Config
 from ..geometry import gimbal_rotation, rot_to_quat
 from ..perception.frames import Frame, Intrinsics
 from ..runtime.perception_stage import PerceptionStage
@@ -125,12 +125,10 @@ def perception_split(config: Config, rng: np.random.Generator) -> dict:
 
 
 def daemon(config: Config, rng: np.random.Generator) -> dict:
-    """The real daemon loop against the SITL (see the module), with the SITL's calibrated sensor model as
-    ``fly`` has it; the flight log's path is reported."""
+    """The real daemon loop against the SITL (see the module) on ``config``: ``bench`` gives it the SITL's
+    configuration, as ``fly`` flies it (``config.sitl_config_files``); the flight log's path is reported."""
     from .sitl_mission import fly
 
-    sensor = read_yaml_mapping(SITL_SENSOR_PATH)["sensor_model"]
-    config = config.model_copy(update={"sensor_model": config.sensor_model.model_copy(update=sensor)})
     _, summary = fly(config, scenario="ellipse", duration_s=DAEMON_OFFBOARD_S, seed=int(rng.integers(0, 1000)))
     return daemon_figures(summary)
 
