@@ -47,8 +47,9 @@ class AltitudeHold:
         return CycleOutputs(sp, {"mode": "track", "supervisor": {"consecutive_failures": 0}})
 
 
-async def _session(tmp_path, pipeline, duration_s, *, during=None, params=None, extra=()):
-    """One auto session against a fresh in-process SITL; ``during(d, runner)`` runs once OFFBOARD is reached."""
+async def _session(tmp_path, pipeline, duration_s, *, during=None, params=None, extra=(), mission=None):
+    """One auto session against a fresh in-process SITL; ``during(d, runner)`` runs once OFFBOARD is reached;
+    ``mission`` more ``Mission`` fields."""
     cfg = load_config([], ["runtime.flight_altitude_m=1.5", f"runtime.state_dir={tmp_path}", *extra])
     link = await MavlinkLink("udpin:127.0.0.1:0").start()
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -58,8 +59,8 @@ async def _session(tmp_path, pipeline, duration_s, *, during=None, params=None, 
     for k, v in (params or {}).items():
         runner.vehicle.autopilot.params[k] = v
     flight_log = FlightLog(tmp_path, cfg)
-    d = CompanionDaemon(cfg, pipeline(cfg), link, flight_log=flight_log, mission=Mission(duration_s=duration_s),
-                        start_mode="auto")  # fmt: skip
+    d = CompanionDaemon(cfg, pipeline(cfg), link, flight_log=flight_log, start_mode="auto",
+                        mission=Mission(duration_s=duration_s, **(mission or {})))  # fmt: skip
     samples = []
     try:
         task = asyncio.create_task(d.run())
@@ -141,3 +142,18 @@ async def test_lax_offboard_loss_parameters_are_refused_before_arming(tmp_path, 
     d, result, runner, _ = await _session(tmp_path, lambda c: AltitudeHold(c, 1.5), 5.0, params=params)
     assert result.status == "refused" and reason in result.reason, result.reason
     assert not any(msg == "armed" for _, msg in runner.vehicle.autopilot.events)
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_flown_on_vision_without_a_visual_estimate_the_mission_never_enters_offboard_and_lands(tmp_path):
+    """``runtime.state_source: vision`` and no visual estimate (here no camera at all): the mission waits
+    ``Mission.vision_ready_s`` after the take-off for one, then lands without OFFBOARD. Before, it entered OFFBOARD
+    and the navigation-invalid failsafe ended the flight there."""
+    d, result, runner, _ = await _session(tmp_path, lambda c: AltitudeHold(c, 1.5), 5.0,
+                                          extra=("runtime.state_source=vision",), mission={"vision_ready_s": 1.5})
+    assert result.status == "refused", (result.status, result.reason)
+    assert "no visual estimate to fly on 1.5 s after the take-off" in result.reason
+    assert "offboard_refused" in result.timings and "phase_offboard" not in result.timings
+    assert "landed" in result.timings and not runner.vehicle.autopilot.armed
+    assert not any("OFFBOARD" in msg for _, msg in runner.vehicle.autopilot.events), runner.vehicle.autopilot.events

@@ -14,19 +14,26 @@ import pytest
 from gcs_pilot import read_tlog
 from test_faults_in_flight import SimTime, ground_truth
 
-from slot_companion.config import load_config
+from slot_companion.config import load_config, sitl_config_files
 from slot_companion.evaluation.sitl_mission import fly
 from slot_companion.localization.state_source import COAST_MAX_S
 from slot_companion.runtime.flight_log import read_flight_log
 
 pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
+# The SITL's calibrated sensor model, as `fly` flies (the default one makes OT-MPC orbit the object at 2 m/s, the
+# camera sweeping the floor: 2 of 3 runs here ended in the failsafe, the VIO lost to vision 44 % of the time,
+# 2026-12-22), and OT-MPC's altitude floor at 1.0 m, 0.5 m above failsafe.min_altitude_m, as the fault flights have
+# it (at its default 0.8 m a CI run's calm chase ended in the minimum-altitude failsafe at 0.39 m, 2026-12-22).
+VIO_SET = ("ot_mpc.z_min_m=1.0",)
 
 
 @pytest.mark.slow
 def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tmp_path):
-    cfg = load_config([], ["runtime.vision_estimator=vio", "runtime.state_source=vision"])
+    cfg = load_config(sitl_config_files(), ["runtime.vision_estimator=vio", "runtime.state_source=vision", *VIO_SET])
     result, s = fly(cfg, scenario="ellipse", duration_s=10.0, seed=0, log_dir=str(tmp_path))
     assert result.status in ("completed", "failsafe"), (result.status, result.reason)
+    if isinstance(s["cpus"], dict):  # perception is the navigation: the SITL is not pinned beside it (sitl_mission)
+        assert s["cpus"]["sitl"] == "not pinned: flying on vision", s["cpus"]
     c = result.counters
     wall = s["wall_s"]
     report = {"imu_forwarded": c["imu_forwarded"], "imu_rejected": c["imu_rejected"], "wall_s": wall}
@@ -115,13 +122,11 @@ def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tm
     # at median errors of 0.011, 0.007 and 0.26 m in 3 runs (a CI run the last), the machine as much as the estimator
     if result.status == "completed":
         assert len(errs) > 250, report
-        # (Flown on the default sensor model, which makes OT-MPC orbit the object at 2 m/s: flown on the SITL's
-        # calibrated one, as `fly` has it, 3 runs here gave a median of 0.015-0.019 m, max 0.026-0.033 m, but a CI
-        # run, its VIO coasting 55 % of the cycles, ended in the minimum-altitude failsafe at 0.39 m: that chase
-        # flies at the 0.8 m floor, 0.3 m above the failsafe's 0.5 m; 2026-12-22.)
-        # (2026-12-21, 7 runs here: median 0.034-0.106 m, max 0.10-0.19 m; 0.130 m median in a CI run. The 10 s
-        # estimate drifts with its keyframe chain over a floor poor in corners: the accuracy tests are on SITL
-        # frames, tests/test_vio_sitl.py)
-        assert report["vio_error_median_m"] < 0.2 and report["vio_error_max_m"] < 0.45, report
+        # (Before, on the default sensor model and the 0.8 m floor, the SITL pinned beside perception: 7 runs
+        # 2026-12-21, median 0.034-0.106 m, max 0.10-0.19 m, 0.130 m median in a CI run, so the bound was 0.2 m.)
+        # (2026-12-22, the SITL not pinned beside perception, 3 runs: median 0.023-0.040 m, max 0.041-0.065 m,
+        # estimate at most 0.11-0.15 s old, coasting 4-7 % of the cycles, the object in the image 96.0-96.6 %;
+        # pinned beside it, 4 of 4 ended in the failsafe, the estimate 0.64-0.76 s old)
+        assert report["vio_error_median_m"] < 0.12 and report["vio_error_max_m"] < 0.3, report
         assert report["nav_valid_share"] >= 0.95 and report["nav_coasting_share"] > 0.0, report
         assert report["object_in_image_pct"] >= 50.0, report

@@ -32,6 +32,7 @@ class Mission:
     takeoff_timeout_s: float = 30.0
     land_timeout_s: float = 60.0
     state_timeout_s: float = 5.0  # s for the first vehicle state after connecting
+    vision_ready_s: float = 10.0  # s after the take-off for a visual estimate to fly on (``state_source: vision``)
 
 
 @dataclass

@@ -86,6 +86,7 @@ class ControlLoop:
         self.cycle_index = 0
         self.generation = 0  # bumped by reset(): older cycles' outputs are stale
         self.vo_sent_t: float | None = None  # t_s of the last VO estimate sent to the autopilot
+        self.vision_fix_t = -math.inf  # t_s (our clock) of the newest visual estimate tracked by vision (not lost)
         self.overload = OverloadMonitor.from_config(cfg)
         self.mark = mark or (lambda name, **fields: None)
 
@@ -188,14 +189,21 @@ class ControlLoop:
             vo = None if snap.vo is None else dataclasses.replace(snap.vo, t_s=min(now, t + snap.vo.t_s - snap.t_s))
             snap = dataclasses.replace(snap, t_s=t, vo=vo, info={**snap.info, "t_s": t, "t_camera_s": snap.t_s})
         c.perceive_ms.append(snap.process_s * 1e3)
+        if snap.vo is not None and not snap.vo.lost and math.isfinite(snap.vo.t_s):
+            self.vision_fix_t = max(self.vision_fix_t, snap.vo.t_s)
         if len(self.snapshots) == self.snapshots.maxlen:
             c.frames_skipped += 1
         self.snapshots.append(snap)
 
+    def vision_ready(self, max_age_s: float) -> bool:
+        """A visual estimate tracked by vision (not lost: neither coasting on the IMU nor reset) at most
+        ``max_age_s`` old: what ``runtime.state_source: vision`` flies on exists."""
+        return 0.0 <= self.clock() - self.vision_fix_t <= max_age_s
+
     # ------------------------------------------------------------------ control
     async def run(self) -> None:
         """The control ticks, on the event loop's thread, which runs at ``runtime.control_priority`` while this
-        runs (:mod:`.priority`; the worker thread too, from its start)."""
+        runs (:mod:`.cpu_scheduling`; the worker thread too, from its start)."""
         previous = raise_to_realtime(self.cfg.runtime.control_priority)
         if isinstance(previous, str):
             log.warning("control threads at normal priority: %s", previous)

@@ -356,6 +356,13 @@ class AutoSequencer(_Sequencer):
             d.streamer.first_send is not None and d.clock() - d.streamer.first_send >= ms.preflight_stream_s),
             ms.preflight_stream_s + 2.0, "the pre-offboard stream")  # fmt: skip
         refusal = offboard_refusal(d.params, cfg.failsafe)  # (re-read after a reboot: checked again here)
+        if refusal is None and cfg.runtime.state_source == "vision":  # flown on vision: not before it is there
+            try:
+                await d.wait_for(lambda: self._expect(OURS_AFTER_TAKEOFF) or d.control.vision_ready(
+                    cfg.failsafe.state_timeout_s), ms.vision_ready_s, "a visual estimate")  # fmt: skip
+            except _d.DaemonError:
+                refusal = (f"no visual estimate to fly on {ms.vision_ready_s:g} s after the take-off "
+                           "(runtime.state_source: vision): the camera, perception or the VO")  # fmt: skip
         if refusal is not None:
             d.mark("offboard_refused", reason=refusal)
             await self._land({*OURS_AFTER_TAKEOFF})
