@@ -901,7 +901,8 @@ LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (the load ends ~15 s in; leavin
 #   cut the control cycles to 29 a second, 8 to 16.9 and 10.7 (2 runs), 12 to 4.4 (the stream at 98.6 / 79.1-81.4 /
 #   52.4 Hz; 396 stale holds with 12); each entered overload 0.57-0.91 s after the load. 8: a third of the ticks
 #   ran or fewer (a machine about 1.5x as fast would run half, the threshold), and the object stayed in view 89-100 %
-#   of the load (26 % with 12). The loop at 50 Hz in this flight: the load must be what overloads the computer, so
+#   of the load (26 % with 12). With 12, two more runs ended in the supervisor's stall failsafe ("no fresh setpoint
+#   for 0.54 s"): past what the flight can ride out on this machine. The loop at 50 Hz in this flight: the load must be what overloads the computer, so
 #   the flight needs capacity to spare without it. On a 2-3x slower CI machine (2026-12-21) the 100 Hz loop was
 #   overloaded from its first second and never left it (the clearing check failed in every run); at 50 Hz there a
 #   run entered and left overload twice before the load, was overloaded all through the load and gave it up 1.69 s
