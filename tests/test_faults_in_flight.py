@@ -4,7 +4,7 @@ companion's flight log and ``.tlog``, the SITL's ground truth) we check, per fau
 action, that the vehicle never came near the ground outside a landing, that every setpoint on the wire was
 finite and in bounds, and that tracking resumed after the faults it can ride out.
 
-Three flights of < 60 s wall each:
+Four flights of < 60 s wall each:
 - ``auto`` start mode (``fly``'s): forced solver failures (a companion-side hook that makes SL-MPC, then OT-MPC,
   fail for a few cycles), camera stall, camera corruption, occlusion, NaN / inf / absurd telemetry, IMU dropout, the
   object dashing out of range: each is ridden out and the mission completes (lands, disarms).
@@ -12,9 +12,9 @@ Three flights of < 60 s wall each:
   forced persistent solver failures each end tracking; the companion holds (or leaves the vehicle to the
   autopilot), and tracks again only after the pilot (``tests/gcs_pilot.py``) selects OFFBOARD again; a one-way
   telemetry loss ends it in a hold that still reaches the autopilot.
-- load: busy processes on the control threads' core for 8 s of an ``auto`` flight; the companion sees the overload
-  in its own timing, sheds perception frames and view plans without flapping, gives that up after the load, and
-  the stream holds its bounds.
+- load (two flights): one busy process per core, then busy processes on the control threads' core, for 8 s of an
+  ``auto`` flight; the companion sees the overload in its own timing, sheds perception frames and view plans
+  without flapping, gives that up after the load, and the stream holds its bounds.
 
 Times: ``sim`` is the SITL's simulated clock (the faults' and the ground truth's); tlog records carry the wall
 clock and are mapped to sim time through the autopilot's time stamps (``SimTime``). The machine is a loaded
@@ -885,7 +885,7 @@ LOAD_ON_SIM_S = 9.0  # sim s: busy processes (other software on the onboard comp
 # under load (a CI run, 2026-12-21: 25 s of tracking were 16.2 sim s, so a load until sim 19 s outlasted the landing)
 LOAD_WALL_S = 8.0
 LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (the load ends ~15 s in; leaving overload takes 2-8 windows), then land
-# The control loop at 50 Hz in this flight: the load must be what overloads the computer, so the flight needs capacity
+# The control loop at 50 Hz in the overload flight: the load must be what overloads the computer, so it needs capacity
 # to spare without it. On a 2-3x slower CI machine (2026-12-21) the 100 Hz loop was overloaded from its first second
 # and never left it (the clearing check failed in every run); at 50 Hz there a run entered and left overload twice
 # before the load, was overloaded all through the load and gave it up 1.69 s after it.
@@ -902,11 +902,7 @@ LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (the load ends ~15 s in; leavin
 #   52.4 Hz; 396 stale holds with 12); each entered overload 0.57-0.91 s after the load. 8: a third of the ticks
 #   ran or fewer (a machine about 1.5x as fast would run half, the threshold), and the object stayed in view 89-100 %
 #   of the load (26 % with 12). With 12, two more runs ended in the supervisor's stall failsafe ("no fresh setpoint
-#   for 0.54 s"): past what the flight can ride out on this machine. The loop at 50 Hz in this flight: the load must be what overloads the computer, so
-#   the flight needs capacity to spare without it. On a 2-3x slower CI machine (2026-12-21) the 100 Hz loop was
-#   overloaded from its first second and never left it (the clearing check failed in every run); at 50 Hz there a
-#   run entered and left overload twice before the load, was overloaded all through the load and gave it up 1.69 s
-#   after it.
+#   for 0.54 s"): past what the flight can ride out on this machine. The loop at 50 Hz (above).
 LOADS = {"per_core": ((), None), "control_core": (("runtime.control_rate_hz=50",), 8)}  # (--set, processes)
 
 

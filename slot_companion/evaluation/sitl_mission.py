@@ -182,12 +182,14 @@ def flight_log_summary(path: str | Path) -> dict:
 
 # ------------------------------------------------------------------------------------------ the mission
 def _pin_sitl(config, cpus: set[int], pid: int) -> list[int] | str:
-    """... unless perception is the navigation (``runtime.state_source: vision``): then the SITL is left to the OS
-    scheduler, which also gives it the control core's spare time. Pinned beside the VIO on a 2-core machine
+    """Pin the SITL (``pid``) to perception's ``cpus``, off the control CPUs: it stands in for the autopilot's own
+    board. Not when perception is the navigation (``runtime.state_source: vision``): then the SITL is left to the
+    OS scheduler, which also gives it the control core's spare time. Pinned beside the VIO on a 2-core machine
     (2026-12-22, 10 s ``ellipse``), the SITL and the perception process overran their core: frames took 26-28 ms
     (median) against 16 ms, the estimate reached the planners 0.41-0.51 s old, and both flights ended in the
     minimum-altitude failsafe; not pinned, both completed (estimate at most 0.11 s old). Flying on the autopilot's
-    state, pinning it keeps the control core's event-loop lag p99 at 3.1-3.3 ms against 6.2-8.9 ms (2 runs each)."""
+    state, pinning it keeps the control core's event-loop lag p99 at 3.1-3.3 ms against 6.2-8.9 ms (2 runs each).
+    Returns the CPUs, or why not pinned."""
     if config.runtime.state_source == "vision":
         return "not pinned: flying on vision"
     return sorted(cpus) if pin(cpus, pid=pid) is not None else "refused"
@@ -226,8 +228,8 @@ def fly(
     # built before the SITL starts, whose world runs from its start: a first run compiles the planners (~30 s)
     pipeline = Pipeline(config, np.random.default_rng(0 if seed is None else seed))
     proc = start_sitl(scenario, mav_port, cam_port, gt_path, sitl_duration, seed, err_path, faults=faults)
-    split = split_cpus(config.runtime.control_cpus)  # the SITL stands in for the autopilot's own board: off the
-    cpus: dict | str | None = split if not isinstance(split, tuple) else {  # control CPUs, with perception ...
+    split = split_cpus(config.runtime.control_cpus)
+    cpus: dict | str | None = split if not isinstance(split, tuple) else {
         "control": sorted(split[0]), "perception": sorted(split[1]), "sitl": _pin_sitl(config, split[1], proc.pid)}
     try:
         result, log_path = asyncio.run(serve(
