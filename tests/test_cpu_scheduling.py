@@ -17,6 +17,7 @@ from slot_companion.runtime.cpu_scheduling import (
     restore,
     split_cpus,
     unpin,
+    worker_priority,
 )
 
 
@@ -113,3 +114,34 @@ def test_the_perception_process_pins_itself_to_the_other_cpus():
         assert seen == {ALLOWED[-1]}
     finally:
         worker.close()
+
+
+def test_the_worker_runs_one_priority_below_the_event_loop_and_only_pinned():
+    """The event loop's thread at ``runtime.control_priority``, the worker one below, so that the stream and the
+    telemetry preempt a solve (at one priority a running solve finished first: lag p99 8.7-9.9 ms); no real-time
+    priority for unpinned control threads, which starved perception on its cores."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from slot_companion.config import load_config
+    from slot_companion.runtime.scheduler import ControlLoop
+
+    assert (worker_priority(10), worker_priority(1), worker_priority(0)) == (9, 0, 0)
+    def policy():
+        return os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK, os.sched_getparam(0).sched_priority
+
+    with ThreadPoolExecutor(1, initializer=control_thread_init, initargs=(7, None)) as ex:
+        got = ex.submit(policy).result()
+    if got[0] != os.SCHED_FIFO:
+        pytest.skip("this machine refuses real-time scheduling")
+    assert got == (os.SCHED_FIFO, 6)
+
+    def loop(cpus):
+        cfg = load_config([], ["runtime.control_priority=10", f"runtime.control_cpus={cpus}"])
+        c = ControlLoop(cfg, None, None, None, None, None, clock=lambda: 0.0, t0=0.0)
+        c.worker.shutdown()
+        return c
+
+    assert loop("[]").priority == 0 and "not pinned" in loop("[]").priority_refusal
+    if len(ALLOWED) > 1:
+        pinned = loop(f"[{ALLOWED[0]}]")
+        assert pinned.priority == 10 and pinned.priority_refusal is None

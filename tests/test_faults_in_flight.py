@@ -903,7 +903,11 @@ LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (the load ends ~15 s in; leavin
 #   ran or fewer (a machine about 1.5x as fast would run half, the threshold), and the object stayed in view 89-100 %
 #   of the load (26 % with 12). With 12, two more runs ended in the supervisor's stall failsafe ("no fresh setpoint
 #   for 0.54 s"): past what the flight can ride out on this machine. The loop at 50 Hz (above).
-LOADS = {"per_core": ((), None), "control_core": (("runtime.control_rate_hz=50",), 8)}  # (--set, processes)
+# The overload flight's control threads at normal priority (runtime.control_priority 0): under SCHED_FIFO busy
+# processes at normal priority cannot take their core (what the priority is for), so it models other software at
+# the control threads' priority, or a computer that refuses the priority.
+LOADS = {"per_core": ((), None),
+         "control_core": (("runtime.control_rate_hz=50", "runtime.control_priority=0"), 8)}  # (--set, processes)
 
 
 def _load_script(clock: GcsClock, stop: threading.Event, seen: dict, cpus: list[set[int]]) -> None:

@@ -207,11 +207,12 @@ runtime:
                                   # [measured here: bench cycle median 3.7 ms]
   perception_latency_s: 0.01      # s, lockstep's model of the perception worker: frame -> snapshot in the control
                                   # cycle [measured here: bench perception median 3.4-3.7 ms, one control period]
-  control_priority: 0             # SCHED_FIFO priority of the event loop and the control worker, 0 = normal
-                                  # scheduling (runtime.cpu_scheduling; needs root, CAP_SYS_NICE or LimitRTPRIO)
-                                  # [measured here: off; on 2 cores shared with perception and the SITL, 10
-                                  # made the cycles more punctual but starved perception (object in the image
-                                  # 32-73 % in 3 of 5 flights): docs/results/realtime.md]
+  control_priority: 0             # SCHED_FIFO priority of the event loop's thread (the control worker one below),
+                                  # 0 = normal scheduling; only with control_cpus (runtime.cpu_scheduling; needs
+                                  # root, CAP_SYS_NICE or LimitRTPRIO) [measured here: off; pinned, 10 met the
+                                  # lag, interval and re-send goals in 6 of 6 `fly` runs (lag p99 1.2-1.7 ms
+                                  # against 2.0-3.3 ms at 0), but beside the SITL on 2 cores the VIO flight's
+                                  # estimate was twice as old: docs/results/realtime.md]
   control_cpus: [0]               # CPUs of the event loop and the control worker; the perception process (and
                                   # fly's SITL) run on the others (runtime.cpu_scheduling); [] = not pinned; a CPU
                                   # this process may not use, or none left for perception: logged, not pinned

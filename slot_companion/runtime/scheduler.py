@@ -72,8 +72,13 @@ class ControlLoop:
         split = split_cpus(cfg.runtime.control_cpus)  # (control CPUs, the others), None, or a refusal's text
         self.cpu_refusal = split if isinstance(split, str) else None
         self.control_cpus, self.other_cpus = split if isinstance(split, tuple) else (None, None)
+        # real-time priority only on cores of their own (cpu_scheduling): unpinned, it starved perception
+        self.priority = cfg.runtime.control_priority if self.control_cpus else 0
+        self.priority_refusal = None
+        if cfg.runtime.control_priority and not self.control_cpus:
+            self.priority_refusal = "not pinned (runtime.control_cpus): on perception's cores they would starve it"
         self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pipeline", initializer=control_thread_init,
-                                         initargs=(cfg.runtime.control_priority, self.control_cpus))  # fmt: skip
+                                         initargs=(self.priority, self.control_cpus))  # fmt: skip
         self.solve: asyncio.Future | None = None
         self.solve_started_t = -math.inf  # when the running (or last) cycle was handed to the worker
         self.snapshots: deque = deque(maxlen=8)  # perception snapshots not yet taken by a cycle
@@ -203,8 +208,8 @@ class ControlLoop:
     # ------------------------------------------------------------------ control
     async def run(self) -> None:
         """The control ticks, on the event loop's thread, which runs at ``runtime.control_priority`` while this
-        runs (:mod:`.cpu_scheduling`; the worker thread too, from its start)."""
-        previous = raise_to_realtime(self.cfg.runtime.control_priority)
+        runs (:mod:`.cpu_scheduling`; the worker thread one below, from its start), when the threads are pinned."""
+        previous = raise_to_realtime(self.priority) if self.priority_refusal is None else self.priority_refusal
         if isinstance(previous, str):
             log.warning("control threads at normal priority: %s", previous)
             self.mark("control_priority_refused", message=previous)
