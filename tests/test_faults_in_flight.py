@@ -4,7 +4,7 @@ companion's flight log and ``.tlog``, the SITL's ground truth) we check, per fau
 action, that the vehicle never came near the ground outside a landing, that every setpoint on the wire was
 finite and in bounds, and that tracking resumed after the faults it can ride out.
 
-Four flights of < 60 s wall each:
+Three flights of < 60 s wall each:
 - ``auto`` start mode (``fly``'s): forced solver failures (a companion-side hook that makes SL-MPC, then OT-MPC,
   fail for a few cycles), camera stall, camera corruption, occlusion, NaN / inf / absurd telemetry, IMU dropout, the
   object dashing out of range: each is ridden out and the mission completes (lands, disarms).
@@ -12,9 +12,9 @@ Four flights of < 60 s wall each:
   forced persistent solver failures each end tracking; the companion holds (or leaves the vehicle to the
   autopilot), and tracks again only after the pilot (``tests/gcs_pilot.py``) selects OFFBOARD again; a one-way
   telemetry loss ends it in a hold that still reaches the autopilot.
-- load (two flights): one busy process per core, then busy processes on the control threads' core, for 8 s of an
-  ``auto`` flight; the companion sees the overload in its own timing, sheds perception frames and view plans
-  without flapping, gives that up after the load, and the stream holds its bounds.
+- load: busy processes on the control threads' core for 8 s of an ``auto`` flight; the companion sees the overload
+  in its own timing, sheds perception frames and view plans without flapping, gives that up after the load, and
+  the stream holds its bounds.
 
 Times: ``sim`` is the SITL's simulated clock (the faults' and the ground truth's); tlog records carry the wall
 clock and are mapped to sim time through the autopilot's time stamps (``SimTime``). The machine is a loaded
@@ -588,8 +588,9 @@ def _check_auto_flight(cfg, result, f: FlightView, bursts, report: dict) -> None
     report["stall3_lost_after_last_detection_s"] = round(t_lost - float(last[-1]), 2)
     assert t_lost - float(last[-1]) < cfg.object_estimator.lost_timeout_s + 0.5 and t_lost < q1
     # (lost 2.1 s into the 3 s stall, so the hold is still braking when the frames come back: from 0.5 s after
-    # the loss to the stall's end it moved 0.296 m in one run; bounded at 0.5 m, braking included)
-    hold = f.positions(t_lost + 0.5, q1)
+    # the loss to the stall's end it moved 0.296 m in one run; bounded at 0.5 m, braking included. Judged over at
+    # least the stall's last 0.2 s: a slow CI run lost it 2.39 s after the last detection, 0.15 s before the end)
+    hold = f.positions(min(t_lost + 0.5, q1 - 0.2), q1)
     assert len(hold) >= 10, (t_lost, q1)
     report["stall3_hold_drift_m"] = round(float(np.max(np.linalg.norm(hold - hold[0], axis=1))), 3)
     assert report["stall3_hold_drift_m"] < 0.5
@@ -889,39 +890,64 @@ LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (the load ends ~15 s in; leavin
 # to spare without it. On a 2-3x slower CI machine (2026-12-21) the 100 Hz loop was overloaded from its first second
 # and never left it (the clearing check failed in every run); at 50 Hz there a run entered and left overload twice
 # before the load, was overloaded all through the load and gave it up 1.69 s after it.
-# Two loads, one flight each:
-# - "per_core": one busy process per core (issue 14's load: other software on the onboard computer), the loop at
-#   its 100 Hz. Pinned (runtime.control_cpus [0], the default), the loop need not be overloaded by it (two per core
-#   were not, 2026-12-22); whatever the loop's state, the stream holds and the degradation is the defined one.
-# - "control_core": busy processes on the control threads' core: other software that lands there, as the OS may
-#   put it on any core the control threads are not isolated from. This one must overload the loop. Spread over the
-#   cores, two per core did not overload it in a CI run (2026-12-22), pinned or not (0 overloaded ticks, 17-22 of
-#   1223-1247 cycles late): the scheduler favours the control threads, which sleep most of a period, over busy ones
-#   on a core of their own. On the control core, one run each here (2-core machine, 2026-12-22, 50 Hz): 4 processes
-#   cut the control cycles to 29 a second, 8 to 16.9 and 10.7 (2 runs), 12 to 4.4 (the stream at 98.6 / 79.1-81.4 /
-#   52.4 Hz; 396 stale holds with 12); each entered overload 0.57-0.91 s after the load. 8: a third of the ticks
-#   ran or fewer (a machine about 1.5x as fast would run half, the threshold), and the object stayed in view 89-100 %
-#   of the load (26 % with 12). With 12, two more runs ended in the supervisor's stall failsafe ("no fresh setpoint
-#   for 0.54 s"): past what the flight can ride out on this machine. The loop at 50 Hz (above).
-# The overload flight's control threads at normal priority (runtime.control_priority 0): under SCHED_FIFO busy
-# processes at normal priority cannot take their core (what the priority is for), so it models other software at
-# the control threads' priority, or a computer that refuses the priority.
-LOADS = {"per_core": ((), None),
-         "control_core": (("runtime.control_rate_hz=50", "runtime.control_priority=0"), 8)}  # (--set, processes)
+# The load: busy processes on the control threads' core (runtime.control_cpus, [0] by default): other software that
+# lands there, as the OS may put it on any core the control threads are not isolated from. It must overload the loop.
+# Issue 14's load, one busy process per core, need not overload it once the control threads are pinned: two per core,
+# spread over the cores, did not overload it in a CI run (2026-12-22), pinned or not (0 overloaded ticks, 17-22 of
+# 1223-1247 cycles late): the scheduler favours the control threads, which sleep most of a period, over busy ones on a
+# core of their own. (One pinned to each core, the loop at 100 Hz, 2 runs: overloaded, because one is on the control
+# core, the stream at 99.5-100 Hz; that flight was dropped for CI's 15 minutes, 2026-12-22.) On the control core, one
+# run each here (2-core machine, 2026-12-22, 50 Hz): 4 processes cut the control cycles to 29 a second, 8 to 16.9 and
+# 10.7 (2 runs), 12 to 4.4 (the stream at 98.6 / 79.1-81.4 / 52.4 Hz; 396 stale holds with 12); each entered overload
+# 0.57-0.91 s after the load. 8: a third of the ticks ran or fewer (a machine about 1.5x as fast would run half, the
+# threshold), and the object stayed in view 89-100 % of the load (26 % with 12). With 12, two more runs ended in the
+# supervisor's stall failsafe ("no fresh setpoint for 0.54 s"): past what the flight can ride out on this machine. The
+# loop at 50 Hz (above).
+# The overload flight's control threads at normal priority (runtime.control_priority 0): under SCHED_FIFO busy processes
+# at normal priority cannot take their core (what the priority is for), so it models other software at the control
+# threads' priority, or a computer that refuses the priority.
+LOAD_SET = ("runtime.control_rate_hz=50", "runtime.control_priority=0")
+# How many busy processes overload the loop and how many stall it depends on the machine: 8 passed 4 runs here and
+# a CI run, then in a slower hour (auto faults flight cycle median 10.9 ms) the flight ended in the stall failsafe.
+# So the load grows as other software would, until the companion says it is overloaded: LOAD_START processes, then
+# LOAD_STEP more each LOAD_STEP_S while no `overload` is in the flight log, at most LOAD_MAX.
+LOAD_START, LOAD_STEP, LOAD_STEP_S, LOAD_MAX = 4, 2, 1.0, 16
 
 
-def _load_script(clock: GcsClock, stop: threading.Event, seen: dict, cpus: list[set[int]]) -> None:
-    """A thread: at LOAD_ON_SIM_S start a ``while True: pass`` process on each of ``cpus``, LOAD_WALL_S later kill
+def _load_script(clock: GcsClock, stop: threading.Event, seen: dict, cpus: set[int], log_dir: Path) -> None:
+    """A thread: at LOAD_ON_SIM_S start LOAD_START ``while True: pass`` processes on ``cpus``, add LOAD_STEP each
+    LOAD_STEP_S until the flight log in ``log_dir`` has an ``overload`` event (or LOAD_MAX), LOAD_WALL_S later kill
     them."""
     while clock.sim_s < LOAD_ON_SIM_S and not stop.is_set():
         time.sleep(0.01)
-    burn = "import os\nos.sched_setaffinity(0, {})\nwhile True: pass"
-    burners = [subprocess.Popen([sys.executable, "-c", burn.format(sorted(c))]) for c in cpus]
-    seen["load_on_sim_s"], seen["load_cpus"], t_on = clock.sim_s, [sorted(c) for c in cpus], time.monotonic()
+    burn = f"import os\nos.sched_setaffinity(0, {sorted(cpus)})\nwhile True: pass"
+    log = next(iter(sorted(log_dir.glob("flight-*.jsonl"))), None)
+    state = {"offset": 0, "overloaded": False}
+
+    def overloaded() -> bool:  # overloaded now, or since the load began (the flight log's events, read as they come)
+        if log is not None and not state["overloaded"]:
+            with open(log, "rb") as f:
+                f.seek(state["offset"])
+                new = f.read()
+            new = new[: new.rfind(b"\n") + 1]  # whole lines only
+            state["offset"] += len(new)
+            for line in new.splitlines():
+                if b'"event":"overload' in line:
+                    state["overloaded"] = b'"event":"overload"' in line  # (an overload_cleared clears it)
+        return state["overloaded"]
+
+    overloaded()  # the state when the load begins (a slow machine may be overloaded already)
+    burners = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(LOAD_START)]
+    seen["load_on_sim_s"], seen["load_cpus"], t_on = clock.sim_s, sorted(cpus), time.monotonic()
+    t_add = t_on
     try:
         while time.monotonic() - t_on < LOAD_WALL_S and not stop.is_set():
-            time.sleep(0.01)
+            if not overloaded() and len(burners) < LOAD_MAX and time.monotonic() - t_add >= LOAD_STEP_S:
+                burners += [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(LOAD_STEP)]
+                t_add = time.monotonic()
+            time.sleep(0.05)
     finally:
+        seen["load_processes"] = len(burners)
         for p in burners:
             p.kill()
             p.wait()
@@ -930,20 +956,17 @@ def _load_script(clock: GcsClock, stop: threading.Event, seen: dict, cpus: list[
 
 @pytest.mark.slow
 @pytest.mark.asyncio
-@pytest.mark.parametrize("load", LOADS)
-async def test_busy_processes_the_overload_is_shed_and_given_up_and_the_stream_holds(tmp_path, load):
+async def test_busy_processes_on_the_control_core_the_overload_is_shed_and_given_up_and_the_stream_holds(tmp_path):
     from slot_companion.runtime.cpu_scheduling import split_cpus
     from slot_companion.runtime.service import serve
     from slot_companion.runtime.streamer import RESEND_PERIODS
 
-    sets, n_control = LOADS[load]
-    cfg = load_config([], [*FLIGHT_SET, f"runtime.state_dir={tmp_path}", *sets])
+    cfg = load_config([], [*FLIGHT_SET, f"runtime.state_dir={tmp_path}", *LOAD_SET])
     sitl = start_sitl(tmp_path, duration_s=90.0)
     clock, stop, seen = GcsClock(sitl.gcs_port), threading.Event(), {}
     split = split_cpus(cfg.runtime.control_cpus)  # the control threads' CPUs; all of them when not pinned
     control = split[0] if isinstance(split, tuple) else os.sched_getaffinity(0)
-    cpus = [{c} for c in sorted(os.sched_getaffinity(0))] if n_control is None else [control] * n_control
-    loader = threading.Thread(target=_load_script, args=(clock, stop, seen, cpus), daemon=True)
+    loader = threading.Thread(target=_load_script, args=(clock, stop, seen, control, tmp_path), daemon=True)
     loader.start()
     try:
         result, log_path = await serve(
@@ -980,37 +1003,35 @@ async def test_busy_processes_the_overload_is_shed_and_given_up_and_the_stream_h
         under = [overloaded_at(t) for t in np.arange(on + 2.0, off, 0.1)]
         report["overloaded_share_of_load"] = round(float(np.mean(under)), 3)  # reported
         report["transitions_under_load"] = sum(on < t < off for t in [*ov, *cleared])
-        if ov:  # the defined degradation: frames shed (view plans and OT-MPC solves: tests/test_overload.py)
-            assert c["frames_shed"] > 0, report
-        if load == "control_core":
-            # overloaded soon after the load starts (the window needs 1 s of ticks; the SITL's clock slips under load;
-            # measured 0.7-2.4 s after it, 2-core machine, 2026-12-21, 4 runs), or already when it starts: two CI runs
-            # (2026-12-22) were on a machine overloaded without the load, one entered at 8.05 s for a load at 9.0 s ...
-            after = 0.0 if overloaded_at(on) else min((t - on for t in ov if t > on), default=float("inf"))
-            report["overloaded_after_load_s"] = round(after, 2)
-            assert after <= 3.5, report
-            # ... and it does not flap: what shedding absorbs may leave it under the load, and a relapse doubles the
-            # dwell (runtime.overload.max_leave_windows; tests/test_overload.py), so at most one more entry while the
-            # load runs. Measured (2-core machine, 2026-12-21): with the doubling 1 or 3 transitions in 8 s of load,
-            # the load's share overloaded 0.67-1.0 (3 runs); without it 1-3 in 8-10 s, 0.28-1.0 (5 runs)
-            assert report["transitions_under_load"] <= 3, report
-            # given up after the load (measured 1.27-1.34 s after it on a quiet machine with leave_windows 2, 0.7-0.9 s
-            # with 1; 4.5 s, with 1, in a CI run whose machine was near the threshold without the load: it was
-            # overloaded at 2.8-6.8 s and 7.8 s before the load too)
-            # (or already under it, when shedding absorbed the load); a relapse's dwell makes it up to 4 s
-            assert not overloaded_at(t_land), report
-            if overloaded_at(off):
-                report["overload_given_up_after_load_s"] = round(min(t for t in cleared if t > off) - off, 2)
+        # the defined degradation: frames shed (view plans and OT-MPC solves: tests/test_overload.py)
+        assert c["frames_shed"] > 0, report
+        # overloaded soon after the load starts (the window needs 1 s of ticks; the SITL's clock slips under load;
+        # measured 0.7-2.4 s after it, 2-core machine, 2026-12-21, 4 runs), or already when it starts: two CI runs
+        # (2026-12-22) were on a machine overloaded without the load, one entered at 8.05 s for a load at 9.0 s ...
+        after = 0.0 if overloaded_at(on) else min((t - on for t in ov if t > on), default=float("inf"))
+        report["overloaded_after_load_s"] = round(after, 2)
+        assert after <= 3.5, report
+        # ... and it does not flap: what shedding absorbs may leave it under the load, and a relapse doubles the
+        # dwell (runtime.overload.max_leave_windows; tests/test_overload.py), so at most one more entry while the
+        # load runs. Measured (2-core machine, 2026-12-21): with the doubling 1 or 3 transitions in 8 s of load,
+        # the load's share overloaded 0.67-1.0 (3 runs); without it 1-3 in 8-10 s, 0.28-1.0 (5 runs)
+        assert report["transitions_under_load"] <= 3, report
+        # given up after the load (measured 1.27-1.34 s after it on a quiet machine with leave_windows 2, 0.7-0.9 s
+        # with 1; 4.5 s, with 1, in a CI run whose machine was near the threshold without the load: it was
+        # overloaded at 2.8-6.8 s and 7.8 s before the load too)
+        # (or already under it, when shedding absorbed the load); a relapse's dwell makes it up to 4 s. On a machine
+        # near the threshold without the load it may come back later: a run in a slow hour (2026-12-22) gave it up
+        # 3.6 s after the load and was overloaded again at the landing, 10 s after it (reported)
+        assert not overloaded_at(off) or any(off < t < t_land for t in cleared), report
+        if overloaded_at(off):
+            report["overload_given_up_after_load_s"] = round(min(t for t in cleared if t > off) - off, 2)
+        report["overloaded_at_landing"] = overloaded_at(t_land)
         # the stream: its rate under load, and no tracking setpoint on the wire longer than the re-send bound
         out = [(float(t), m) for t, d, m in f.recs if d == "out" and m.get_type() in (
             "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED")]  # fmt: skip
         t_out = f.sim(np.asarray([t for t, _ in out]))
         n_load = int(np.sum((t_out >= on) & (t_out < off)))
         report["setpoint_rate_under_load_hz"] = round(n_load / (off - on), 1)
-        if load == "per_core":  # measured 99.5-100 Hz (2 runs, 2026-12-22); 84.5 Hz on a 2-3x slower machine, at
-            # 50 Hz beside two busy processes per core (2026-12-21); the control core's load starves the event loop
-            # too (79.1-81.4 Hz): reported
-            assert report["setpoint_rate_under_load_hz"] >= 80.0, report
         report["object_in_image_under_load"] = round(f.in_image(on, off), 3)  # reported: the load's cost
         report["object_in_image_before_load"] = round(f.in_image(t_off + 2.0, on), 3)
         report["cycles_per_s_under_load"] = round(float(np.sum((f.cycle_t >= on) & (f.cycle_t < off))) / (off - on), 1)
