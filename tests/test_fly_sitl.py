@@ -11,7 +11,7 @@ import warnings
 
 import pytest
 
-from slot_companion.config import SITL_SENSOR_PATH, load_config
+from slot_companion.config import load_config, sitl_config_files
 from slot_companion.evaluation.sitl_mission import fly
 
 pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
@@ -19,7 +19,7 @@ pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machin
 
 @pytest.mark.slow
 def test_daemon_flies_the_sitl_mission(tmp_path):
-    cfg = load_config([str(SITL_SENSOR_PATH)])  # as the `fly` command has it
+    cfg = load_config(sitl_config_files())  # as the `fly` command has it
     result, s = fly(cfg, scenario="ellipse", duration_s=10.0, seed=0, log_dir=str(tmp_path))
     assert result.status == "completed", (result.status, result.reason, s.get("sitl_stderr"))
     gt = s["ground_truth"]
