@@ -110,7 +110,10 @@ def test_endpoint_offer_rule():
     ep = _Endpoint("udpout:localhost:9", 1, 1)
     try:
         home, stranger, newcomer = ("127.0.0.1", 9), ("127.0.0.1", 4000), ("127.0.0.1", 4001)
-        t0 = ep.remote_heard_s
+        # the home counts as heard at the endpoint's start (monotonic s); the rule is checked from a start whose sums
+        # below are exact in binary floating point: from the clock's own (16379.42 s in a CI run) "exactly the
+        # timeout" came out 2e-12 s longer than it
+        t0 = ep.remote_heard_s = 1024.0
         assert ep.remote == home and ep.remote_alive(t0)  # the configured peer counts as heard at start
         assert not ep.offer(stranger, t0 + 1.0)  # the remote is alive: refused
         assert ep.offer(home, t0 + 2.0) and ep.remote == home  # the remote itself: alive again
