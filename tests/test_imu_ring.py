@@ -66,3 +66,31 @@ def test_the_camera_attitude_is_carried_to_the_frame_time_by_the_rates():
     q, g = attitude_at_frame(q0, [0.5], [0.0, 0.0, 1.0], [2.0], float("nan"))  # unknown state time: as it is
     np.testing.assert_allclose(g, [0.5])
     np.testing.assert_allclose(q, q0)
+
+
+def test_each_frame_gets_the_state_at_its_own_time_from_the_state_ring():
+    """A perception process behind its camera perceives a frame 0.3 s older than the newest state: the gimbal
+    angle, attitude and position at the frame are the ones at that time (interpolated between the states around
+    it), not the newest state's carried back over at most FRAME_STATE_MAX_DT_S (0.1-0.2 rad off in a gimbal sweep
+    of a starved flight, which the VIO took for a body tilt). Beyond the ring's span: the newest state, as before."""
+    from slot_companion.geometry import euler_to_quat, quat_to_euler
+    from slot_companion.runtime.perception_worker import StateRing
+
+    ring = StateRing(mp.get_context("spawn"), n_g=1, size=64)
+    assert ring.at(1.0) is None  # no state yet
+    for k in range(100):  # 100 Hz: yaw 1 rad/s, gimbal 0.5 rad/s, flying +x at 2 m/s; 36 overwritten
+        t = 10.0 + 0.01 * k
+        ring.push(np.r_[t, 2.0 * (t - 10.0), 0, 1.5, euler_to_quat(0, 0, t - 10.0), -0.5 * (t - 10.0),
+                        2.0, 0, 0, 0, 0, 1.0, -0.5])  # fmt: skip
+    row, t_state = ring.at(10.695)  # 0.295 s behind the newest (10.99), between two states
+    assert t_state == 10.695
+    np.testing.assert_allclose(row[8], -0.5 * 0.695, atol=1e-12)  # gimbal
+    np.testing.assert_allclose(quat_to_euler(row[4:8]), [0, 0, 0.695], atol=1e-4)
+    np.testing.assert_allclose(row[1:4], [1.39, 0, 1.5], atol=1e-12)
+    row, t_state = ring.at(10.2)  # older than the ring holds: the newest
+    assert t_state == 10.99 and math.isclose(row[8], -0.5 * 0.99)
+    row, t_state = ring.at(11.5)  # newer than every state: the newest (carried by attitude_at_frame)
+    assert t_state == 10.99
+    ring.push(np.r_[math.nan, np.zeros(3), 1, 0, 0, 0, 0, np.zeros(6), 0])  # a state of unknown time
+    row, t_state = ring.at(10.695)
+    assert t_state is None and row[4] == 1.0  # the newest, as is

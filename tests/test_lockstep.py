@@ -133,20 +133,18 @@ def test_object_lost_with_land_action_ends_the_run_landing():
 
 
 def test_flying_on_the_visual_inertial_estimate_holds():
-    """lab_station, 4 s, naive chasing on the vision state, without the chase's localizability term (which
-    keeps the features in view here: VO alone then holds as well, 1.46 vs 1.30 cm): with the SITL's IMU, the VIO
-    bridges the feature-poor views of the search (measured: ATE 1.16 cm, lost 0.03 s, no reset; VO alone 7.2 cm,
-    3 resets). Bounds with margin: VIO ATE <= 5 cm, lost <= 0.1 s, no reset; VO alone's ATE at least 1.2x the
-    VIO's (deterministic). The VIO's bridging is shown in test_vio_sitl.py too."""
+    """lab_station, 4 s, naive chasing on the vision state, without the chase's localizability term: with the
+    SITL's IMU, the VIO holds through the feature-poor views of the search. Measured: ATE 1.73 cm, lost 0.03 s, no
+    reset. Bounds with margin: ATE <= 5 cm, lost <= 0.1 s, no reset. (VO alone: 0.93 cm, no reset, now that the
+    estimate is carried to the control time by the autopilot's displacement; 7.2 cm and 3 resets when its own
+    noisy velocity carried it. The VIO's bridging of a featureless stretch is shown in test_vio_sitl.py.)"""
     from slot_companion.config import SITL_SENSOR_PATH
 
     base = ["runtime.state_source=vision", "ot_mpc.w_p=0", "ot_mpc.w_features=0"]
     vio = run_lockstep(load_config([SITL_SENSOR_PATH], [*base, "runtime.vision_estimator=vio"]), "lab_station", 4.0)
-    vo = run_lockstep(load_config([SITL_SENSOR_PATH], [*base, "runtime.vision_estimator=vo"]), "lab_station", 4.0)
-    assert vio.exit_status is ExitStatus.COMPLETED and vo.exit_status is ExitStatus.COMPLETED
-    a, b = vio.metrics["vo"], vo.metrics["vo"]
+    assert vio.exit_status is ExitStatus.COMPLETED
+    a = vio.metrics["vo"]
     assert a["frames"] >= 110 and a["resets"] == 0 and a["lost_s"] <= 0.1 and a["ate_m"] <= 0.05, a
-    assert b["ate_m"] >= 1.2 * a["ate_m"], (a, b)
 
 
 def test_resets_count_re_anchors_after_a_steady_fix_not_the_starts_anchoring_attempts():

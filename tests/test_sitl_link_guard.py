@@ -186,18 +186,23 @@ def _run(seconds, peer, stranger=None, fuzz=None, talkers=None, hb_period_s=1.0)
     t0 = time.monotonic()
     next_hb = t0
     fuzz = list(fuzz or [])
-    per_tick = max(1, math.ceil(len(fuzz) / (seconds / 0.005)))
-    while time.monotonic() - t0 < seconds:
+    n_fuzz = len(fuzz)
+    while (elapsed := time.monotonic() - t0) < seconds:
         if time.monotonic() >= next_hb:
             for t in talkers:
                 t.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
             next_hb += hb_period_s
-        for _ in range(min(per_tick, len(fuzz))):
+        # all of it by the window's last tick, however long a tick takes (at a fixed count per 5 ms tick, a
+        # slower loop sent only 2560-2664 of 3000 in the window)
+        due = n_fuzz if elapsed + 0.01 >= seconds else math.ceil(n_fuzz * elapsed / seconds)
+        while fuzz and n_fuzz - len(fuzz) < due:
             stranger.raw(fuzz.pop())
         peer.pump()
         if stranger:
             stranger.pump()
         time.sleep(0.005)
+    while fuzz:  # a tick that ran past the window's end
+        stranger.raw(fuzz.pop())
     return peer.heartbeats - hb0, (stranger.heartbeats - shb0) if stranger else 0
 
 
@@ -231,7 +236,7 @@ def test_garbage_and_foreign_packets_from_another_socket_do_not_redirect_the_str
         assert stranger.datagrams == 0 and s_during == s_after == 0
         assert ep.remote == ("127.0.0.1", peer.port) and s["remote_switches"] == 0
         assert not runner.vehicle.armed  # the foreign system's ARM was never obeyed
-        # loopback UDP drops some of a 3000-datagram burst on a busy machine (measured 2816-2900 counted)
+        # loopback UDP drops some of a 3000-datagram burst on a busy machine (measured 2816-3000 counted)
         assert s["foreign_datagrams"] >= 2700 and s["own_or_zero_id"] > 0 and s["handler_errors"] == 0
 
         # a silent peer's link may be taken by a newcomer with valid MAVLink, and falls back home after it

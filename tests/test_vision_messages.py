@@ -15,7 +15,13 @@ from slot_companion.geometry import (
     quat_to_rot,
     rot_to_quat,
 )
-from slot_companion.localization.state_source import COAST_MAX_S, COAST_MAX_STD_M, NavState, select_nav_state
+from slot_companion.localization.state_source import (
+    COAST_MAX_S,
+    COAST_MAX_STD_M,
+    AutopilotTrack,
+    NavState,
+    select_nav_state,
+)
 from slot_companion.localization.visual_odometry import VoEstimate
 from slot_companion.mavlink.vision_messages import (
     from_upper_triangle,
@@ -208,3 +214,33 @@ def test_state_source_selection():
     assert np.allclose(select_nav_state("vision", 1.1, ap, _vo(v=None)).v_w_m_s, ap.v_w_m_s)
     with pytest.raises(ValueError):
         select_nav_state("gps", 1.0, ap)
+
+
+def test_an_old_vision_estimate_is_carried_to_now_by_the_autopilots_displacement():
+    """A perception process behind its camera delivers an estimate 0.4 s old while the vehicle brakes a 2 m/s
+    climb at 5 m/s^2: carried by the autopilot's displacement since the estimate's time, the flown position is
+    the estimate's own (0.03 m off the truth) moved with the vehicle; carried by the estimate's velocity it
+    overshot by 0.5 a age^2 = 0.4 m (in a starved daemon flight the altitude loop on such states swung from 1.1 to
+    3.8 m). A stale autopilot state is not trusted for it: the velocity carries it, as before."""
+    q = rot_to_quat(np.eye(3))
+
+    def truth(t):
+        return NavState(t, np.array([0.0, 0.0, 1.5 + 2.0 * t - 2.5 * t * t]), np.array([0.0, 0.0, 2.0 - 5.0 * t]), q)
+
+    track = AutopilotTrack(span_s=1.0)
+    for k in range(51):  # the autopilot's state at 100 Hz up to now (0.5 s)
+        track.add(truth(0.01 * k))
+    t_vo, now = 0.103, 0.5  # between two autopilot states
+    old = truth(t_vo)
+    vo = VoEstimate(t_s=t_vo, p_w_m=old.p_w_m + [0.0, 0.0, 0.03], R_w_c=np.eye(3), v_w_m_s=old.v_w_m_s,
+                    cov_6=np.eye(6) * 1e-4, cov_v=np.eye(3) * 1e-4, n_inliers=100, n_tracked=100, lost=False,
+                    reset_counter=0, keyframe_id=1, quality_pct=100, points_w_m=np.zeros((0, 3)))  # fmt: skip
+    nav = select_nav_state("vision", now, truth(now), vo, 0.5, track)
+    assert nav.valid
+    np.testing.assert_allclose(nav.p_w_m, truth(now).p_w_m + [0.0, 0.0, 0.03], atol=1e-4)  # interpolation: 1e-4
+    np.testing.assert_allclose(nav.v_w_m_s, truth(now).v_w_m_s, atol=1e-9)
+    by_velocity = select_nav_state("vision", now, truth(now), vo, 0.5)  # no track
+    assert by_velocity.p_w_m[2] - truth(now).p_w_m[2] > 0.39
+    stale = select_nav_state("vision", now, truth(now - 0.6), vo, 0.5, track)  # the autopilot's state 0.6 s old
+    np.testing.assert_allclose(stale.p_w_m, by_velocity.p_w_m)
+    assert track.at(-0.1) is None and track.at(0.6) is None  # outside the states it holds

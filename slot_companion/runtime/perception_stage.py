@@ -149,6 +149,7 @@ class PerceptionStage:
         feats = self.feature_map.points_w_m()
         if self.vio is not None:
             info["vio_imu_rejected"], info["vio_imu_gaps"] = self.vio.n_rejected_imu, self.vio.n_imu_gaps
+            info["vio_gated"] = self.vio.n_gated  # vision measurements the VIO's gate refused so far
         return PerceptionSnapshot(float(frame.t_s), obs, vo_est, np.array(feats, copy=True), info, errors,
                                   time.perf_counter() - c0)  # fmt: skip
 

@@ -55,7 +55,7 @@ from ..config import Config
 from ..estimation.information_filter import EstimatorInputError, ObjectInformationFilter
 from ..estimation.predictor import ConstantVelocityPredictor
 from ..geometry import gimbal_rotation, quat_to_euler, quat_to_rot
-from ..localization.state_source import NavState, select_nav_state
+from ..localization.state_source import AutopilotTrack, NavState, select_nav_state
 from ..localization.visual_odometry import VoEstimate
 from ..perception.frames import Frame
 from ..planning.ot_mpc import OtMpc, feature_direction, vech
@@ -194,6 +194,7 @@ class Pipeline:
         self._t_prev: float | None = None
         self._last_good: VehicleState | None = None
         self._vo_est: VoEstimate | None = None
+        self._ap_track = AutopilotTrack(span_s=self.cfg.failsafe.state_timeout_s + 0.5)
         self._features_w_m = np.zeros((0, 3))
         self._path: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, path (N+1,3), vel (N+1,3))
         self._ot_failures = 0
@@ -257,7 +258,9 @@ class Pipeline:
             status["frame"] = self._fuse(snap)
 
         auto = NavState(st.t_s, st.pos_w_m, st.vel_w_m_s, st.q_wb)
-        nav = select_nav_state(self.cfg.runtime.state_source, t, auto, self._vo_est, self.cfg.failsafe.state_timeout_s)
+        self._ap_track.add(auto)
+        nav = select_nav_state(self.cfg.runtime.state_source, t, auto, self._vo_est, self.cfg.failsafe.state_timeout_s,
+                               self._ap_track)  # fmt: skip
         status["nav"] = {"source": nav.source, "valid": bool(nav.valid), "p_w_m": _lst(nav.p_w_m)}
         if nav.coasting:
             status["nav"]["coasting"] = True

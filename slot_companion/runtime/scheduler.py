@@ -224,9 +224,9 @@ class ControlLoop:
             restore(previous)
 
     def share_state(self):
-        """The newest vehicle state (None before one is known) to the perception process, which perceives each frame
-        with it (a frame more than 0.1 s from it is not perceived): on every control tick and, while no control
-        loop runs (before OFFBOARD, landing, the pilot flying), on each telemetry update (the daemon)."""
+        """The newest vehicle state (None before one is known) into the perception process's state ring, from which
+        it perceives each frame with the state at the frame's time (``StateRing.at``): on every control tick and,
+        while no control loop runs (before OFFBOARD, landing, the pilot flying), on each telemetry update."""
         state = self.telemetry.vehicle_state()
         if state is not None and self.perception_worker is not None:
             self.perception_worker.set_state(state.pos_w_m, state.q_wb, state.gimbal_angles_rad,
