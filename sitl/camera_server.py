@@ -116,6 +116,12 @@ def corrupt_frame(frame: bytes, mode: str, rng: np.random.Generator) -> bytes:
     raise ValueError(f"unknown corruption {mode!r}; expected noise, crc, size or truncated")
 
 
+#: B, each client socket's send buffer (Linux doubles it), below one frame: a client slower than the camera
+#: blocks the sender, and its one-frame slot keeps the newest frame (``dropped`` counts the others), as a camera
+#: driver's latest-frame queue does; autotuned to 4 MB the kernel queued 2-3 frames behind it
+SEND_BUFFER_B = 1 << 18
+
+
 class _Client:
     """One connected client: a one-frame slot and a sender thread."""
 
@@ -313,6 +319,7 @@ class CameraServer:
                 return
             if conn.family == socket.AF_INET:
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_B)
             name = f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) else (addr or "unix")
             client = _Client(conn, name, self.send_timeout_s, self._remove)
             with self._lock:

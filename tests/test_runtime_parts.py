@@ -251,3 +251,31 @@ def test_no_attitude_goes_out_on_a_state_older_than_max_predict():
                      "SET_POSITION_TARGET_LOCAL_NED"]  # fmt: skip
     assert streamer.counters.stale_state_holds == 2
     np.testing.assert_allclose([streamer.hold.x, streamer.hold.y, streamer.hold.z], [2.0, 1.0, -1.5])  # NED
+
+
+def test_telemetry_carries_the_attitude_and_gimbal_to_the_states_time_by_their_rates():
+    """Position, attitude and gimbal come in three messages, each with its own time_boot_ms: the state, at the
+    older of the position's and attitude's times, has the attitude and the gimbal angles carried back to it (a
+    gimbal sweeping at 2 rad/s is 0.06 rad further 30 ms later: the camera rotation a frame is perceived with)."""
+    from sitl import mavlink_server as sitl_mav
+    from sitl.rotations import matrix_to_quat
+    from slot_companion.geometry import gimbal_rotation
+    from slot_companion.runtime.telemetry import Telemetry
+
+    link = SimpleNamespace(autopilot=SimpleNamespace(known=True, system_id=1, component_id=1),
+                           to_local_time=lambda t: t)  # fmt: skip
+    tel = Telemetry(("tilt",), link, clock=lambda: 10.0)
+    q_ned = sitl_mav.quat_enu_flu_to_ned_frd(euler_to_quat(0.0, 0.0, 0.3))
+    w_frd = sitl_mav.flu_to_frd(np.array([0.0, 0.0, 1.0]))  # yawing left at 1 rad/s
+    q_g = sitl_mav.quat_body_flu_to_frd(matrix_to_quat(gimbal_rotation([-0.5], ("tilt",))))
+    msgs = (mav.MAVLink_local_position_ned_message(9_950, 1.0, 2.0, -1.5, 0.0, 0.0, 0.0),
+            mav.MAVLink_attitude_quaternion_message(9_960, *q_ned, *w_frd, [0.0] * 4),
+            mav.MAVLink_gimbal_device_attitude_status_message(0, 0, 9_980, mav.GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME,
+                                                              list(q_g), 0.0, -2.0, 0.0, 0, math.nan, math.nan, 1))
+    for m in msgs:  # tilt rate +2 rad/s: FRD pitch rate -2
+        m._header = SimpleNamespace(srcSystem=1, srcComponent=1)
+        tel.on_message(m)
+    s = tel.vehicle_state()
+    assert math.isclose(s.t_s, 9.95)
+    np.testing.assert_allclose(s.gimbal_angles_rad, [-0.5 - 2.0 * 0.03], atol=1e-6)
+    np.testing.assert_allclose(quat_to_euler(s.q_wb), [0.0, 0.0, 0.3 - 1.0 * 0.01], atol=1e-6)

@@ -40,6 +40,12 @@ _FLAG_DEPTH = 1
 _MAX_PAYLOAD_B = 64 * 1024 * 1024
 
 
+#: B, the camera socket's receive buffer (Linux doubles it: room for about one 640x480 RGB-D frame of 1.5 MB), so
+#: that a reader slower than the camera gets the server's newest frame rather than a queue: autotuned to 32 MB
+#: here, the buffer held up to 20 frames and the perception process ran 0.7 s behind its camera
+RECV_BUFFER_B = 1 << 20
+
+
 class SitlCameraSource(FrameSource):
     """Client of the SITL camera server (protocol v1, ``docs/camera-protocol.md``).
 
@@ -139,9 +145,14 @@ class SitlCameraSource(FrameSource):
             if self.unix_path:
                 sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
                 sock.settimeout(wait_s)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER_B)
                 sock.connect(self.unix_path)
             else:
-                sock = socket.create_connection((self.host, self.port), timeout=wait_s)
+                family, kind, proto, _, addr = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_STREAM)[0]
+                sock = socket.socket(family, kind, proto)
+                sock.settimeout(wait_s)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER_B)  # before connect: the window
+                sock.connect(addr)
         except TimeoutError:
             raise FrameStalled(f"camera server {self.address}: connect timed out") from None
         except OSError as exc:

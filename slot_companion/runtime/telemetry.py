@@ -75,7 +75,7 @@ class Telemetry:
     def __init__(self, axes: tuple[str, ...], link, clock: Callable[[], float]) -> None:
         self.axes, self.link, self.clock = axes, link, clock
         self.pos = self.att = None  # (t_s, arrival_s, values...)
-        self.gimbal: tuple[np.ndarray, np.ndarray] | None = None
+        self.gimbal: tuple[float, np.ndarray, np.ndarray] | None = None  # (time s, joint angles rad, rates rad/s)
         self.gimbal_primary: tuple[int, int] | None = None  # GIMBAL_MANAGER_STATUS primary control (sys, comp)
         self.gimbal_status_t: float = -math.inf  # arrival of the last GIMBAL_MANAGER_STATUS
         self.landed_state = mav.MAV_LANDED_STATE_UNDEFINED
@@ -116,7 +116,8 @@ class Telemetry:
                 self.att = (self._stamp(msg.time_boot_ms, now), now, q, w)
             elif name == "GIMBAL_DEVICE_ATTITUDE_STATUS":
                 q_wb = self.att[2] if self.att is not None else None
-                self.gimbal = convert.gimbal_device_attitude(msg, self.axes, q_wb)
+                g, gr = convert.gimbal_device_attitude(msg, self.axes, q_wb)
+                self.gimbal = (self._stamp(msg.time_boot_ms, now), g, gr)
             elif name == "GIMBAL_MANAGER_STATUS":
                 self.gimbal_primary = (int(msg.primary_control_sysid), int(msg.primary_control_compid))
                 self.gimbal_status_t = now
@@ -142,11 +143,19 @@ class Telemetry:
         return self.landed_state == mav.MAV_LANDED_STATE_ON_GROUND
 
     def vehicle_state(self) -> VehicleState | None:
-        """The newest state, or None before position, attitude and gimbal have all arrived."""
+        """The newest state, or None before position, attitude and gimbal have all arrived: at the older of the
+        position's and the attitude's times, the attitude and the gimbal angles (each stamped by its own message)
+        carried to it by their rates (clipped to +-MAX_PREDICT_S). A frame's camera rotation is composed from
+        them: the gimbal's status (50 Hz) taken as of the state's time was up to 20 ms off, 0.01-0.04 rad in a
+        gimbal sweep, which the VIO's gate refuses."""
         if self.pos is None or self.att is None or self.gimbal is None:
             return None
-        g, gr = self.gimbal
-        return VehicleState(min(self.pos[0], self.att[0]), self.pos[2], self.pos[3], self.att[2], self.att[3], g, gr)
+        t = min(self.pos[0], self.att[0])
+        t_g, g, gr = self.gimbal
+        dt_a = float(np.clip(t - self.att[0], -MAX_PREDICT_S, MAX_PREDICT_S))
+        dt_g = float(np.clip(t - t_g, -MAX_PREDICT_S, MAX_PREDICT_S))
+        q = quat_turned_by_body_rate(self.att[2], self.att[3], dt_a)
+        return VehicleState(t, self.pos[2], self.pos[3], q, self.att[3], g + gr * dt_g, gr)
 
     def vertical_thrust(self, thrust_norm: float) -> float | None:
         """T cos(tilt) of a collective thrust ``thrust_norm`` at the current attitude; None without one."""
