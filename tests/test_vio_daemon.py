@@ -128,6 +128,8 @@ def test_the_daemon_feeds_the_autopilots_imu_to_the_visual_inertial_estimator(tm
         # estimate at most 0.11-0.15 s old, coasting 4-7 % of the cycles, the object in the image 96.0-96.6 %;
         # pinned beside it, 4 of 4 ended in the failsafe, the estimate 0.64-0.76 s old. A CI check in a slow hour:
         # median 0.133 m, max 0.284 m, coasting 51 % of the cycles, so the bounds stay at 0.2 and 0.45 m)
+        # (2026-12-22, each frame with the state at its time, the IMU awaited, the latest-frame camera socket: 3
+        # runs in a slow hour: median 0.029-0.073 m, max 0.040-0.093 m, coasting error max 0.031-0.045 m)
         assert report["vio_error_median_m"] < 0.2 and report["vio_error_max_m"] < 0.45, report
         assert report["nav_valid_share"] >= 0.95 and report["nav_coasting_share"] > 0.0, report
         assert report["object_in_image_pct"] >= 50.0, report
