@@ -298,25 +298,30 @@ def _failed(message: str) -> PlanResult:
 
 class FailingPipeline:
     """The real pipeline with a companion-side hook: from sim time ``t`` (``clock()``) on, once the planner named
-    (``low_level`` = SL-MPC, ``ot_mpc``) has solved ``AFTER_OK`` times in a row (so that there is a plan to fall back
-    on), it returns FAILED for ``n`` calls (``n`` None: until ``release()``). Everything else is the wrapped
-    pipeline's."""
+    (``low_level`` = SL-MPC, ``ot_mpc``) has solved ``AFTER_OK`` times in a row, each within ``OK_GAP_S`` of the
+    one before (so that there is a fresh plan to fall back on: counted across a lost stretch, in which OT-MPC does
+    not run, a CI run's burst hit the first cycle after it, whose fallback was rightly a hold), it returns FAILED
+    for ``n`` calls (``n`` None: until ``release()``). Everything else is the wrapped pipeline's."""
 
     AFTER_OK = 20
+    OK_GAP_S = 0.2
 
     def __init__(self, inner, clock, bursts) -> None:
         self.inner, self.clock = inner, clock
         self.bursts = [{"t": t, "planner": p, "left": n, "failed": 0, "at": None} for t, p, n in bursts]
         self.released = False
         self._ok = {"low_level": 0, "ot_mpc": 0}
+        self._ok_t = {"low_level": -math.inf, "ot_mpc": -math.inf}  # sim time of the last good solve
         for name in ("low_level", "ot_mpc"):
             planner = getattr(inner, name)
             planner.solve = self._wrap(name, planner.solve)
 
     def _wrap(self, name, solve):
         def wrapped(*args, **kw):
+            now = self.clock()
+            if now - self._ok_t[name] > self.OK_GAP_S:
+                self._ok[name] = 0  # not solving for a while (lost, shed): the last plan is not fresh
             if not self.released:
-                now = self.clock()
                 for b in self.bursts:
                     if b["planner"] != name or now < b["t"] or (b["left"] is not None and b["left"] <= 0):
                         continue
@@ -328,6 +333,8 @@ class FailingPipeline:
                         return _failed(f"injected {name} failure")
             res = solve(*args, **kw)
             self._ok[name] = self._ok[name] + 1 if res.usable else 0
+            if res.usable:
+                self._ok_t[name] = now
             return res
 
         return wrapped
