@@ -279,3 +279,11 @@ def test_telemetry_carries_the_attitude_and_gimbal_to_the_states_time_by_their_r
     assert math.isclose(s.t_s, 9.95)
     np.testing.assert_allclose(s.gimbal_angles_rad, [-0.5 - 2.0 * 0.03], atol=1e-6)
     np.testing.assert_allclose(quat_to_euler(s.q_wb), [0.0, 0.0, 0.3 - 1.0 * 0.01], atol=1e-6)
+    # a gimbal status stamped 0 (a device that leaves time_boot_ms unset): taken at its arrival (10.0 s), not
+    # refused as a clock step back
+    zero = mav.MAVLink_gimbal_device_attitude_status_message(0, 0, 0, mav.GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME,
+                                                             list(q_g), 0.0, -2.0, 0.0, 0, math.nan, math.nan, 1)
+    zero._header = SimpleNamespace(srcSystem=1, srcComponent=1)
+    tel.on_message(zero)
+    assert tel.rejected == 0
+    np.testing.assert_allclose(tel.vehicle_state().gimbal_angles_rad, [-0.5 - 2.0 * 0.05], atol=1e-6)

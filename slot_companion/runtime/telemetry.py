@@ -117,7 +117,8 @@ class Telemetry:
             elif name == "GIMBAL_DEVICE_ATTITUDE_STATUS":
                 q_wb = self.att[2] if self.att is not None else None
                 g, gr = convert.gimbal_device_attitude(msg, self.axes, q_wb)
-                self.gimbal = (self._stamp(msg.time_boot_ms, now), g, gr)
+                # its own time (the arrival when implausible, e.g. a device that leaves it 0); not a reboot sign
+                self.gimbal = (autopilot_time_to_local(self.link, msg.time_boot_ms * 1e-3, now, 0.5), g, gr)
             elif name == "GIMBAL_MANAGER_STATUS":
                 self.gimbal_primary = (int(msg.primary_control_sysid), int(msg.primary_control_compid))
                 self.gimbal_status_t = now
