@@ -77,7 +77,7 @@ def test_each_frame_gets_the_state_at_its_own_time_from_the_state_ring():
     from slot_companion.runtime.perception_worker import StateRing
 
     ring = StateRing(mp.get_context("spawn"), n_g=1, size=64)
-    assert ring.at(1.0) is None  # no state yet
+    assert ring.at(1.0) is None and ring.newest_t() is None  # no state yet
     for k in range(100):  # 100 Hz: yaw 1 rad/s, gimbal 0.5 rad/s, flying +x at 2 m/s; 36 overwritten
         t = 10.0 + 0.01 * k
         ring.push(np.r_[t, 2.0 * (t - 10.0), 0, 1.5, euler_to_quat(0, 0, t - 10.0), -0.5 * (t - 10.0),
@@ -90,7 +90,7 @@ def test_each_frame_gets_the_state_at_its_own_time_from_the_state_ring():
     row, t_state = ring.at(10.2)  # older than the ring holds: the newest
     assert t_state == 10.99 and math.isclose(row[8], -0.5 * 0.99)
     row, t_state = ring.at(11.5)  # newer than every state: the newest (carried by attitude_at_frame)
-    assert t_state == 10.99
+    assert t_state == 10.99 and ring.newest_t() == 10.99
     ring.push(np.r_[math.nan, np.zeros(3), 1, 0, 0, 0, 0, np.zeros(6), 0])  # a state of unknown time
     row, t_state = ring.at(10.695)
-    assert t_state is None and row[4] == 1.0  # the newest, as is
+    assert t_state is None and row[4] == 1.0 and ring.newest_t() is None  # the newest, as is

@@ -128,6 +128,13 @@ class StateRing:
         k = n % self.size
         return np.concatenate([rows[k:], rows[:k]])
 
+    def newest_t(self) -> float | None:
+        """The newest state's time (s, frames' clock; None before any state or when unknown)."""
+        with self._count.get_lock():
+            n = self._count.value
+            t = self._rows[((n - 1) % self.size) * self.width] if n else math.nan
+        return t if math.isfinite(t) else None
+
     def at(self, t_s: float) -> tuple[np.ndarray, float | None] | None:
         """(row, its time) of the state at ``t_s`` (s, frames' clock): the two states around it interpolated
         (time = ``t_s``), else the newest state (time: its own, None when unknown). None before any state."""
@@ -248,8 +255,7 @@ def _main(config, camera_url: str, states: StateRing, send, stop, stride, imu: I
                 send.send(("no_state", ""))
                 continue
             s, state_t = got
-            newest = states.at(math.inf)  # the newest state: how far perception is behind the vehicle
-            newest_t = newest[1] if newest is not None else None
+            newest_t = states.newest_t()  # how far perception is behind the vehicle
             # an object measurement from a frame this far behind the newest state is late for the filter
             stale = stale_frame(frame.t_s, newest_t)
             if stale and stage.vio is None:  # not perceived: skip to the fresh frames (the VIO tracks every one)
