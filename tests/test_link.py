@@ -270,6 +270,33 @@ async def test_timesync_offset():
         await _until(lambda: any(m.ts1 == 123 and m.tc1 > 0 for m in peer.of_type("TIMESYNC")))
 
 
+def test_timesync_follows_a_step_of_the_autopilots_clock_once_a_second_sample_confirms_it():
+    """A SITL that slips its clock under load (or a reboot) steps the offset: kept, the old shortest round trips
+    misdated every state for up to 8 samples (8 s), and the perception refused every frame as stale. One outlier
+    alone does not move the offset: it is asked again at once."""
+    link = MavlinkLink("udpout:127.0.0.1:9")
+    sent: list = []
+    link.send = sent.append
+
+    def reply(now: float, rtt: float, offset: float) -> None:  # our request sent rtt ago, a clock offset ahead
+        link._on_timesync(mav.MAVLink_timesync_message(round((now - 0.5 * rtt + offset) * 1e9),
+                                                       round((now - rtt) * 1e9)), now)  # fmt: skip
+
+    for k in range(8):
+        reply(10.0 + k, 0.002, 5.0)
+    assert link.clock_offset_s == pytest.approx(5.0, abs=1e-6)
+    reply(18.0, 0.001, 5.3)  # the shortest round trip yet, 0.3 s off: no step on its own word
+    assert link.clock_offset_s == pytest.approx(5.0, abs=1e-6) and link.stats.timesync_steps == 0
+    assert [m.tc1 for m in sent] == [0]  # asked again, now
+    reply(18.01, 0.003, 5.0)  # the answer agrees with the kept samples: the outlier is forgotten
+    reply(19.0, 0.006, 4.7)  # the clock slipped 0.3 s: two samples agree (longer round trips than the kept ones)
+    assert link.clock_offset_s == pytest.approx(5.0, abs=1e-6)
+    reply(19.01, 0.006, 4.7)
+    assert link.clock_offset_s == pytest.approx(4.7, abs=1e-6) and link.stats.timesync_steps == 1
+    reply(20.0, 0.008, 4.704)  # within the round trips' bound: kept beside it, no step
+    assert link.clock_offset_s == pytest.approx(4.7, abs=1e-6) and link.stats.timesync_steps == 1
+
+
 @pytest.mark.asyncio
 async def test_timesync_from_another_sender_does_not_move_the_clock_offset():
     async with linked() as (link, peer):
@@ -285,9 +312,8 @@ async def test_timesync_from_another_sender_does_not_move_the_clock_offset():
         await _until(lambda: link.autopilot.heartbeats == 2)  # fence: everything above was handled
         assert link.clock_offset_s == pytest.approx(5.0, abs=0.01)
         assert not any(m.ts1 == 777 for m in peer.of_type("TIMESYNC"))  # only the autopilot's are answered
-        # the same reply from the autopilot is taken: the test above can fail. The link keeps the shortest round
-        # trip of its last 8 samples, so 8 replies replace the earlier ones, however slow the machine is (one
-        # reply lost to an earlier, shorter round trip in a loaded CI run)
+        # the same reply from the autopilot is taken: the test above can fail. Two of them that agree are a step
+        # of its clock; 8 are sent, so that the answers to the link's own requests in between cannot matter
         for _ in range(8):
             ts1 = link._now_ns()
             peer.mav.send(mav.MAVLink_timesync_message(ts1 + 100_000_000_000, ts1))

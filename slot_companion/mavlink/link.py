@@ -77,6 +77,12 @@ STREAM_REOPEN_PERIOD_S = 1.0  # s between attempts to reopen a lost serial / TCP
 STREAM_OUT_MAX_BYTES = 65536  # unsent bytes kept for a stream; further messages are dropped (counted)
 DEFAULT_SERIAL_BAUD = 115200  # mavutil's default
 _TIMESYNC_KEEP = 8  # samples kept; the one with the shortest round trip wins
+#: s beyond the round trips' bound (a sample's offset is within half its round trip of the truth) at which a
+#: TIMESYNC sample disagrees with the kept ones: the peer's clock stepped (a SITL slipping its clock under load, a
+#: reboot). Two such samples that agree with each other replace the kept ones: kept, a 0.25 s slip misdated every
+#: state on the frames' clock for up to 8 s, and every frame was refused as stale (docs/results/faults.md)
+_TIMESYNC_STEP_TOL_S = 0.01
+_TIMESYNC_CONFIRM_PERIOD_S = 0.1  # s: at most this often, a disagreeing sample is confirmed at once by a request
 _URL_FORMS = "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, serial:DEVICE[:BAUD] or DEVICE[,BAUD]"
 
 
@@ -146,10 +152,17 @@ class LinkStats:
     dropped_to_slow_consumers: int = 0
     tlog_records: int = 0
     acks_inferred: int = 0  # commands taken as carried out without their ACK: the effect seen in telemetry
+    timesync_steps: int = 0  # steps of the autopilot's clock found by TIMESYNC (its offset then re-learnt)
     by_type: Counter = field(default_factory=Counter)
 
     def as_dict(self) -> dict:
         return {k: dict(v) if isinstance(v, Counter) else v for k, v in self.__dict__.items()}
+
+
+def _agree(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """Whether two TIMESYNC samples (round trip s, offset s) can share one clock offset: each is within half its
+    round trip of the truth (plus ``_TIMESYNC_STEP_TOL_S``)."""
+    return abs(a[1] - b[1]) <= 0.5 * (a[0] + b[0]) + _TIMESYNC_STEP_TOL_S
 
 
 class Subscription:
@@ -388,6 +401,8 @@ class MavlinkLink:
         self._cmd_locks: dict[int, asyncio.Lock] = {}
         self._tasks: list[asyncio.Task] = []
         self._timesync: deque[tuple[float, float]] = deque(maxlen=_TIMESYNC_KEEP)  # (rtt_s, offset_s)
+        self._timesync_step: tuple[float, float] | None = None  # a sample that disagreed with the kept ones
+        self._timesync_confirm_t = -math.inf
         self._autopilot_seen: asyncio.Event | None = None
 
     @classmethod
@@ -965,11 +980,25 @@ class MavlinkLink:
         if not 0.0 <= rtt < 1.0:
             return  # not one of ours (or stale)
         offset = msg.tc1 * 1e-9 - 0.5 * (sent_s + now)
-        self._timesync.append((rtt, offset))
+        sample = (rtt, offset)
+        if self._timesync and not _agree(sample, min(self._timesync)):
+            step, self._timesync_step = self._timesync_step, sample
+            if step is None or not _agree(sample, step):  # one sample alone is no step: ask again, now
+                if now - self._timesync_confirm_t >= _TIMESYNC_CONFIRM_PERIOD_S:
+                    self._timesync_confirm_t = now
+                    self.send(mav.MAVLink_timesync_message(0, self._now_ns()))
+                return
+            log.info("TIMESYNC: the autopilot's clock stepped by %+.3f s", offset - self.clock_offset_s)
+            self._timesync.clear()  # two samples agree on a new offset: the peer's clock stepped
+            self._timesync.append(step)
+            self.stats.timesync_steps += 1
+        self._timesync_step = None
+        self._timesync.append(sample)
 
     @property
     def clock_offset_s(self) -> float | None:
-        """Autopilot clock minus ours (s), from the lowest-RTT recent TIMESYNC; None before the first."""
+        """Autopilot clock minus ours (s), from the lowest-RTT of the recent TIMESYNC samples since its clock last
+        stepped; None before the first."""
         if not self._timesync:
             return None
         return min(self._timesync)[1]
