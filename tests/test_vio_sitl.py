@@ -161,3 +161,16 @@ def test_an_imu_dropout_is_ridden_out_on_vision():
     assert run.lost[gap].sum() <= 2 and run.reset_counter[-1] == 0, (run.lost[gap].sum(), run.reset_counter[-1])
     assert np.linalg.norm(e[gap], axis=1).max() <= 0.02  # 2x the measured
     assert m2.max() <= 16.27, m2.max()  # chi2_3(0.999)
+
+
+def test_measurements_refused_by_the_gate_grow_the_covariance_to_cover_the_error():
+    """The same IMU gap with the gap's covariance off (gap stds 0, as by default): the held sample leaves the
+    estimate off, and the gate refuses the frames that say so (measured 10 of them, seed 0). Each refusal adds its
+    position residual to the covariance, so the reported error covers the true one: NEES max 7.4 over the gap and
+    after it, against 37.8 without that growth (seed 1: 8.0 against 45.4); bounded at chi2_3(0.999)."""
+    run = fly(seed=0, duration_s=10.0, imu_gap_s=(IMU_GAP_S,))
+    t = run.t_s - HOVER_S
+    after = t >= IMU_GAP_S[0]
+    assert run.vio.n_gated >= 5, run.vio.n_gated  # the premise: the gate refused frames (measured 10)
+    m2 = nees((run.p_true - run.p_est)[after], run.cov_15[after, 0:3, 0:3])
+    assert m2.max() <= 16.27, m2.max()

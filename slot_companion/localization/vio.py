@@ -12,7 +12,9 @@ Method (loosely coupled, with stochastic cloning):
   copied into the state with its covariance and cross-covariances (6 more error states).
 - **Update**: every tracked frame measures the current camera pose in the keyframe camera frame
   (PnP with the keyframe's depth, the object's boxes excluded) with the PnP least-squares
-  covariance, scaled by ``vision_cov_scale`` and floored; a chi-square gate rejects outliers.
+  covariance, scaled by ``vision_cov_scale`` and floored; a chi-square gate rejects outliers. A refused
+  measurement adds its position residual's outer product (world frame) to the position covariance: the
+  estimate or the measurement is wrong, and the filter cannot tell which, so its reported error covers both.
   The relative pose observes velocity, tilt (through gravity) and the biases; the global
   position and yaw stay unobservable and drift with the keyframe chain, as they must.
 - **Initialization**: from the first still ``init_still_s`` of IMU samples (gyro and accel
@@ -428,6 +430,9 @@ class VisualInertialOdometry:
         m2 = float(r @ S_inv @ r)
         if not math.isfinite(m2) or m2 > prm.gate_chi2:
             self.n_gated += 1
+            if math.isfinite(m2):  # the estimate may be as far off as the refused measurement puts it
+                e_w = self._kR @ r[:3]  # world m: the camera's measured minus estimated position
+                P[_P, _P] += np.outer(e_w, e_w)
             return False
         K = PHt @ S_inv
         dx = K @ r
