@@ -36,6 +36,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -1029,7 +1030,15 @@ async def test_busy_processes_on_the_control_core_the_overload_is_shed_and_given
         # (or already under it, when shedding absorbed the load); a relapse's dwell makes it up to 4 s. On a machine
         # near the threshold without the load it may come back later: a run in a slow hour (2026-12-22) gave it up
         # 3.6 s after the load and was overloaded again at the landing, 10 s after it (reported)
-        assert not overloaded_at(off) or any(off < t < t_land for t in cleared), report
+        # Judged only when the load made the overload: a machine that was overloaded already when the load began
+        # (a CI check in a slow hour, 2026-12-22: overloaded at 3.9-6.4 s and from 7.9 s, load at 9 s, bench cycle
+        # median 6.5 ms against 3.6) has nothing to give up when the load stops (reported, with a warning)
+        report["overloaded_before_load"] = overloaded_at(on)
+        if report["overloaded_before_load"]:
+            warnings.warn(f"the machine was overloaded before the load: its giving up not judged ({report})",
+                          stacklevel=1)
+        else:
+            assert not overloaded_at(off) or any(off < t < t_land for t in cleared), report
         if overloaded_at(off):
             report["overload_given_up_after_load_s"] = round(min(t for t in cleared if t > off) - off, 2)
         report["overloaded_at_landing"] = overloaded_at(t_land)

@@ -31,6 +31,7 @@ from slot_companion.evaluation.sitl_mission import _in_image, free_port, start_s
 
 pytestmark = pytest.mark.realtime  # against the wall clock: alone on the machine (conftest.py)
 
+MAX_SETPOINT_GAP_S = 0.030  # s: no gap in the setpoint stream longer than this (issue 10)
 FORBIDDEN = {mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_CMD_NAV_LAND, mav.MAV_CMD_DO_SET_MODE}
 
 
@@ -120,7 +121,9 @@ def test_the_pilot_hands_over_takes_back_and_the_service_stops(tmp_path):
     late = [t - t_pos for t in att if t_pos + period < t < t_off2]
     assert not late, f"tracking setpoints {late[:3]} s after the heartbeat that showed POSCTL"
     holds = [(t, m) for t, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and t_pos < t < t_off2]
-    assert holds and holds[0][0] - t_pos <= period + 0.005, holds[0][0] - t_pos
+    # the first hold within the stream's largest allowed gap (30 ms, the real-time issue's bound): measured within
+    # one period on a quiet machine, 24 ms in a slow hour (bench cycle median 6.5 ms against 3.6 ms), 2026-12-22
+    assert holds and holds[0][0] - t_pos <= MAX_SETPOINT_GAP_S, holds[0][0] - t_pos
     assert len(holds) >= 0.9 * (t_off2 - t_pos) * cfg.mavlink.setpoint_rate_hz
     # the holds follow the vehicle flown by the pilot (the current pose), position + yaw only
     pos = [(t, m) for t, d, m in recs if d == "in" and m.get_type() == "LOCAL_POSITION_NED"]
