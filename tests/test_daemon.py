@@ -39,12 +39,14 @@ class FakePipeline:
         self.cfg, self.block_s, self.nan_every = cfg, block_s, nan_every
         self.fail = threading.Event()
         self.steps = 0
+        self.starts: list[float] = []  # perf_counter s at each step's start
 
     def reset(self) -> None:
         self.steps = 0
 
     def step(self, inputs):
         self.steps += 1
+        self.starts.append(time.perf_counter())
         if self.block_s:
             time.sleep(self.block_s)
         if self.fail.is_set():
@@ -131,6 +133,29 @@ async def test_setpoint_stream_keeps_rate_and_sends_only_fresh_output():
     assert gimbal and gimbal[-1].pitch == pytest.approx(-0.3)  # pitch = -tilt
     gaps_ms = np.asarray(c.gap_ms)  # the machine may be loaded: no bound on the single worst gap
     assert gaps_ms.size > 200 and 8.0 < np.median(gaps_ms) < 12.0 and np.percentile(gaps_ms, 90) < 25.0
+
+
+@pytest.mark.asyncio
+async def test_a_late_cycles_successor_starts_when_it_ends_not_at_the_next_free_tick():
+    """12 ms solves at a 10 ms period: each cycle starts the moment the one before it ends (the ticks re-phased
+    to it), 12 ms apart; skipping to the next free tick would start them 20 ms apart."""
+    cfg = load_config([])
+    pipeline = FakePipeline(cfg, block_s=0.012)
+    async with linked() as (link, peer):
+        peer.heartbeat()
+        d = CompanionDaemon(cfg, pipeline, link, start_mode="auto")
+        control = asyncio.create_task(d.control.run())
+        await asyncio.sleep(1.0)
+        control.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await control
+    gaps_ms = np.diff(pipeline.starts) * 1e3
+    c = d.counters
+    assert gaps_ms.size > 40, gaps_ms.size
+    # measured: median 12.2-12.3 ms; at the next free tick it is 20 ms (a loaded machine only lengthens a gap)
+    assert np.median(gaps_ms) < 16.0, np.median(gaps_ms)
+    assert c.rephased_cycles >= 0.8 * c.cycles and c.skipped_cycles <= 0.1 * c.cycles, (c.rephased_cycles,
+                                                                                         c.skipped_cycles, c.cycles)
 
 
 # ------------------------------------------------------------------------------------------ missions

@@ -246,8 +246,8 @@ def fly(
                      "timings_s": result.timings, "cpus": cpus, "daemon": {k: result.counters.get(k) for k in (
                          "setpoint_rate_hz", "setpoints_sent", "setpoints_resent", "hold_setpoints_sent",
                          "stale_holds", "stale_state_holds", "max_setpoint_gap_s", "setpoint_interval_ms", "cycles",
-                         "skipped_cycles", "missed_deadlines", "on_time_share", "control_slips", "loop_lag_ms",
-                         "pipeline_errors", "rejected_setpoints", "frames", "frames_skipped", "cycle_ms",
+                         "skipped_cycles", "rephased_cycles", "missed_deadlines", "on_time_share", "control_slips",
+                         "loop_lag_ms", "pipeline_errors", "rejected_setpoints", "frames", "frames_skipped", "cycle_ms",
                          "perception_ms", "view_planner_ms", "view_slots_deferred", "overload_transitions",
                          "overloaded_ticks", "frames_shed", "frames_stale", "frames_state_old", "imu_forwarded",
                          "imu_rejected", "hover_thrust")}}  # fmt: skip

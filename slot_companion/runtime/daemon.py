@@ -48,6 +48,7 @@ STATUS_PERIOD_S = 0.5
 class Counters:
     cycles: int = 0
     skipped_cycles: int = 0  # control ticks that found the previous solve still running
+    rephased_cycles: int = 0  # cycles started the moment a late one ended (the control ticks re-phased to it)
     missed_deadlines: int = 0  # cycles that took longer than one control period
     pipeline_errors: int = 0
     rejected_setpoints: int = 0

@@ -9,11 +9,13 @@
   (when its output reaches the wire): it hands the newest vehicle state, predicted forward by its age plus
   the solve time (:func:`~.telemetry.predict_state`), and the frame that arrived since the last cycle to
   ``pipeline.step`` in the worker (``loop.run_in_executor``; never two solves at
-  once). A tick that finds the worker busy is skipped (``skipped_cycles``); a cycle longer than its period
-  is a missed deadline (``missed_deadlines``). Each cycle's record (inputs, state age and prediction,
-  setpoint, status, time) goes to the flight log from the worker. The output is offered to the streamer;
-  with ``runtime.state_source: vision`` each new VO estimate goes to the autopilot as ODOMETRY +
-  VISION_POSITION_ESTIMATE.
+  once). A tick that finds the worker busy waits for it up to the next tick's time: the next cycle starts the
+  moment a late one ends and the ticks are re-phased to that instant (``rephased_cycles``), so a late cycle
+  costs its lateness, not the rest of a period; a cycle still running at the next tick's time skips the tick
+  (``skipped_cycles``). A cycle longer than its period is a missed deadline (``missed_deadlines``). Each cycle's
+  record (inputs, state age and prediction, setpoint, status, time) goes to the flight log from the worker.
+  The output is offered to the streamer; with ``runtime.state_source: vision`` each new VO estimate goes to
+  the autopilot as ODOMETRY + VISION_POSITION_ESTIMATE.
 - The view planner in its own slot: after a control cycle, in the same worker, when the time left before
   the next tick exceeds ``view_planner.time_budget_s`` (:meth:`ControlLoop._schedule_view_slot`).
 - With ``runtime.vision_estimator: vio``: each HIGHRES_IMU (at ``mavlink.imu_rate_hz``) on the frames' clock into the
@@ -250,9 +252,17 @@ class ControlLoop:
             if self.overload.overloaded:
                 self.counters.overloaded_ticks += 1
             state = self.share_state()  # every tick, also a busy one
-            if busy:
-                self.counters.skipped_cycles += 1
-            else:
+            if busy:  # a late cycle: its successor starts the moment it ends, the ticks re-phased to that instant
+                done, _ = await asyncio.wait({self.solve}, timeout=max(0.0, next_t + period - self.clock()))
+                if done:
+                    self.counters.rephased_cycles += 1
+                    now = next_t = self.clock()
+                    self.last_tick = now
+                    busy = False
+                    state = self.share_state()
+                else:  # still running a period on: this tick is skipped
+                    self.counters.skipped_cycles += 1
+            if not busy:
                 snaps = tuple(self.snapshots)
                 self.snapshots.clear()
                 t_plan = now + self.cfg.runtime.solve_time_s  # the instant this cycle's output reaches the wire
