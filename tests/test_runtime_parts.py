@@ -287,3 +287,36 @@ def test_telemetry_carries_the_attitude_and_gimbal_to_the_states_time_by_their_r
     tel.on_message(zero)
     assert tel.rejected == 0
     np.testing.assert_allclose(tel.vehicle_state().gimbal_angles_rad, [-0.5 - 2.0 * 0.05], atol=1e-6)
+
+
+def test_the_service_freezes_the_heap_built_before_it_flies_and_thaws_it_after(tmp_path, monkeypatch):
+    """What exists when the daemon starts (the pipeline, the link, the modules) is frozen out of the garbage
+    collector while it flies (a full collection of fly's heap took 34-76 ms, a setpoint gap; frozen, what is left
+    is new), and given back when the session ends."""
+    import asyncio
+    import gc
+    import socket
+
+    from slot_companion.runtime import service
+    from slot_companion.runtime.mission import MissionResult
+
+    seen = {}
+
+    class Probe:  # the daemon, reduced to what serve() calls
+        def __init__(self, *args, **kwargs) -> None:
+            pass
+
+        async def run(self):
+            seen["frozen"], seen["tracked"] = gc.get_freeze_count(), len(gc.get_objects())
+            return MissionResult("completed")
+
+    monkeypatch.setattr(service, "CompanionDaemon", Probe)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    assert gc.get_freeze_count() == 0
+    result, _ = asyncio.run(service.serve(CFG, url=f"udpin:127.0.0.1:{port}", pipeline=object(),
+                                          log_dir=str(tmp_path), install_signal_handlers=False))  # fmt: skip
+    assert result.ok
+    assert seen["frozen"] > 10_000 and seen["tracked"] < 0.1 * seen["frozen"], seen
+    assert gc.get_freeze_count() == 0

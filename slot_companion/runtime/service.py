@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import gc
 import logging
 import signal
 import sys
@@ -82,6 +83,8 @@ async def serve(
     loop = asyncio.get_running_loop()
     switch_s = sys.getswitchinterval()
     sys.setswitchinterval(GIL_SWITCH_S)  # the event loop gets the GIL back from the solver thread sooner
+    gc.collect()
+    gc.freeze()  # what was built so far is never traversed again: a full collection took 34-74 ms, not ~1
     try:
         await link.start()
         daemon = CompanionDaemon(
@@ -97,6 +100,7 @@ async def serve(
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
         sys.setswitchinterval(switch_s)
+        gc.unfreeze()
         notifier.notify("STOPPING=1")
         notifier.close()
         await link.close()
