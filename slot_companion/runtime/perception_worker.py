@@ -19,6 +19,7 @@ maps them to its own (:meth:`ControlLoop.camera`).
 
 from __future__ import annotations
 
+import gc
 import math
 import multiprocessing as mp
 import time
@@ -225,6 +226,8 @@ def _main(config, camera_url: str, states: StateRing, send, stop, stride, imu: I
     stage = PerceptionStage(config)
     source = open_frame_source(camera_url, Intrinsics.from_config(config.camera),
                                timeout_s=config.perception.frame_timeout_s)  # fmt: skip
+    gc.collect()
+    gc.freeze()  # the stage and the source, built once, out of the garbage collector's way (as the daemon's)
     n_read = imu_seen = imu_lost = 0
     pending: list[ImuReading] = []  # IMU readings for the frames to come
     imu_newest_t = -math.inf  # the newest IMU reading's time (frames' clock)
