@@ -55,6 +55,7 @@ from .overload import OverloadChange, OverloadMonitor
 from .perception_worker import PerceptionProcess
 from .pipeline import CycleInputs, CycleOutputs
 from .telemetry import autopilot_time_to_local, predict_state
+from .wake import WakeTimer
 
 log = logging.getLogger(__name__)
 
@@ -239,6 +240,13 @@ class ControlLoop:
     async def _ticks(self) -> None:
         period = 1.0 / self.cfg.runtime.control_rate_hz
         loop = asyncio.get_running_loop()
+        wake = WakeTimer(self.clock)  # woken at each tick's time by a timerfd (:mod:`.wake`)
+        try:
+            await self._tick_loop(period, loop, wake)
+        finally:
+            wake.close()
+
+    async def _tick_loop(self, period: float, loop, wake: WakeTimer) -> None:
         next_t = self.clock()
         while True:
             now = self.clock()
@@ -278,13 +286,11 @@ class ControlLoop:
                                                   self.generation)  # fmt: skip
                 self.solve.add_done_callback(self._on_cycle_done)
             next_t += period
-            delay = next_t - self.clock()
-            if delay < -period:
+            if next_t - self.clock() < -period:
                 self.counters.control_slips += 1
                 next_t = self.clock()
-                delay = 0.0
             self.next_tick_t = next_t
-            await asyncio.sleep(max(0.0, delay))
+            await wake.until(next_t)
 
     def _on_overload(self, change: OverloadChange) -> None:
         """Shed (or restore) the work :mod:`.overload` names, and say so."""

@@ -25,7 +25,6 @@ previous one stays (``rejected_setpoints``). Times on the daemon's clock (s).
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import math
 from collections.abc import Callable
@@ -36,6 +35,7 @@ from ..geometry import quat_to_euler
 from ..mavlink import convert
 from ..mavlink.position_target import hold_target, position_target_message
 from .telemetry import MAX_PREDICT_S
+from .wake import WakeTimer
 
 STATES = ("off", "hold", "track")
 RESEND_PERIODS = 2.0  # control periods a plan stage may stay on the wire (re-sent) before it is stale
@@ -146,16 +146,19 @@ class SetpointStreamer:
 
     # ------------------------------------------------------------------ the stream
     async def run(self) -> None:
+        """The stream at ``mavlink.setpoint_rate_hz``, woken at each send's time by a timerfd (:mod:`.wake`)."""
         period = 1.0 / self.cfg.mavlink.setpoint_rate_hz
+        wake = WakeTimer(self.clock)
         next_t = self.clock()
-        while True:
-            self.send_once()
-            next_t += period
-            delay = next_t - self.clock()
-            if delay < -period:
-                next_t = self.clock()
-                delay = 0.0
-            await asyncio.sleep(max(0.0, delay))
+        try:
+            while True:
+                self.send_once()
+                next_t += period
+                if next_t - self.clock() < -period:
+                    next_t = self.clock()
+                await wake.until(next_t)
+        finally:
+            wake.close()
 
     def send_once(self) -> None:
         if self.state == "track" and self.link.autopilot.mode != "OFFBOARD":
