@@ -88,8 +88,8 @@ class WakeTimer:
         if self._fd is None and not (self._usable and self._open()):
             await asyncio.sleep(delay)
             return
-        frac, whole = math.modf(t_s)
-        spec = _Itimerspec(_Timespec(0, 0), _Timespec(int(whole), int(frac * 1e9)))
+        sec, nsec = divmod(math.ceil(t_s * 1e9), 1_000_000_000)  # rounded up: never before t_s
+        spec = _Itimerspec(_Timespec(0, 0), _Timespec(sec, nsec))
         if self._libc.timerfd_settime(self._fd, _TFD_TIMER_ABSTIME, ctypes.byref(spec), None) != 0:
             await asyncio.sleep(delay)
             return
