@@ -291,8 +291,8 @@ def test_telemetry_carries_the_attitude_and_gimbal_to_the_states_time_by_their_r
 
 def test_the_service_freezes_the_heap_built_before_it_flies_and_thaws_it_after(tmp_path, monkeypatch):
     """What exists when the daemon starts (the pipeline, the link, the modules) is frozen out of the garbage
-    collector while it flies (a full collection of fly's heap took 34-76 ms, a setpoint gap; frozen, what is left
-    is new), and given back when the session ends."""
+    collector while it flies (a full collection of fly's heap in flight took 38-45 ms, a setpoint gap; frozen,
+    0.5-1.7 ms: what is left is new), and given back when the session ends."""
     import asyncio
     import gc
     import socket

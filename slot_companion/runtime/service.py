@@ -84,7 +84,7 @@ async def serve(
     switch_s = sys.getswitchinterval()
     sys.setswitchinterval(GIL_SWITCH_S)  # the event loop gets the GIL back from the solver thread sooner
     gc.collect()
-    gc.freeze()  # what was built so far is never traversed again: a full collection took 34-74 ms, not ~1
+    gc.freeze()  # what was built so far is never traversed again: a full collection in flight 38-45 ms -> 0.5-1.7
     try:
         await link.start()
         daemon = CompanionDaemon(
