@@ -12,7 +12,7 @@ from slot_companion.estimation.information_filter import (
     information_weight,
 )
 from slot_companion.estimation.measurement import sample_measurement
-from slot_companion.estimation.predictor import ConstantVelocityPredictor
+from slot_companion.estimation.predictor import ConstantVelocityPredictor, predict_object
 from slot_companion.geometry import look_at_w_c
 
 WHITE = ["object_estimator.noise_correlation_s=0"]
@@ -65,6 +65,46 @@ def test_monte_carlo_nees_is_inside_its_chi_square_band():
         nees.append(e @ np.linalg.solve(f.cov_w_m2, e))
     lo, hi = _chi2_band(3 * runs)
     assert lo <= sum(nees) <= hi, (sum(nees) / runs, lo / runs, hi / runs)
+
+
+def _moving_object_nees(with_velocity: bool, runs: int = 60, steps: int = 150) -> float:
+    """Mean NEES of the filter after 5 s on an object driving 0.25 m/s (plus the filter's random walk), a camera
+    circling it at 1.6 m and 30 Hz, measurements drawn from V (6); the filter moved by ``predict_object``
+    (the predictor's velocity as its known input) or alone (a static model)."""
+    cfg = load_config(overrides=WHITE)
+    oe, sm = cfg.object_estimator, cfg.sensor_model
+    rng = np.random.default_rng(11)
+    dt, v = 1.0 / 30.0, np.array([0.25, 0.0, 0.0])
+    nees = []
+    for _ in range(runs):
+        f, pred = ObjectInformationFilter(oe), ConstantVelocityPredictor(oe)
+        p_t = np.zeros(3)
+        for k in range(steps):
+            if k:
+                if with_velocity:
+                    predict_object(f, pred, dt)
+                else:
+                    f.predict(dt)
+                    pred.predict(dt)
+                p_t = p_t + v * dt + rng.normal(0.0, math.sqrt(oe.process_noise_m2_s * dt), 3)
+            ang = 0.8 * k * dt
+            p_c = p_t + np.array([1.2 * math.cos(ang), 1.2 * math.sin(ang), 1.0])
+            R = look_at_w_c(p_c, p_t)
+            z, V = sample_measurement(p_t, p_c, R, sm.e_rho, sm.e_beta, rng)
+            f.update(z, V, R, p_c)
+            pred.update(z, V, R, p_c)
+        e = f.position_w_m - p_t
+        nees.append(e @ np.linalg.solve(f.cov_w_m2, e))
+    return float(np.mean(nees))
+
+
+def test_the_filter_moves_with_the_predictors_velocity_and_stays_consistent_on_a_moving_object():
+    """With the predictor's velocity as its input the filter's NEES on a driving object stays in the band of the
+    tables (3 is ideal): measured 5.4-6.3 over 4 seeds of 60 runs with white 30 Hz frames, the most confident
+    case, a little over 3 from the velocity's own error; bound 8. As a static model its Q (0.001 m^2/s) cannot
+    cover 0.25 m/s: measured 36-41, bound 20."""
+    assert 1.5 <= _moving_object_nees(True) <= 8.0
+    assert _moving_object_nees(False) > 20.0
 
 
 def test_gate_rejects_an_outlier_and_correlated_frames_carry_less_information():

@@ -1,8 +1,11 @@
 """Time-continuous information filter (7) on the object position, A = 0 as inside the OT-MPC.
 
-Model: p_T' = w, w ~ N(0, Q) with Q = q I (``process_noise_m2_s``, m^2/s), so (7) reads
-S' = -S Q S + M and xi' = -S Q xi + H^T V^-1 z. Between measurements (M = 0) the solution is
-closed-form: P = S^-1 grows as P + Q dt and the mean x = S^-1 xi stays put. A camera measurement
+Model: p_T' = v + w, w ~ N(0, Q) with Q = q I (``process_noise_m2_s``, m^2/s) and v (m/s) a known input:
+the constant-velocity predictor's velocity (:func:`~.predictor.predict_object`; 0 while it has none), so that
+Q covers the error of that velocity, not the object's whole motion. (7) reads S' = -S Q S + M and
+xi' = -S Q xi + S v + H^T V^-1 z. Between measurements (M = 0) the solution is closed-form: P = S^-1 grows
+as P + Q dt and the mean x = S^-1 xi moves by v dt. The input leaves S alone, so the OT-MPC's S (A = 0)
+is this filter's. A camera measurement
 (5a) z (camera frame C, m) with covariance V (6) updates S += H^T V^-1 H, xi += H^T V^-1 (z + H p_C)
 with H = R_W^C, i.e. an information-form fusion of the world-frame point p_C + R_w_c z with
 covariance R_w_c V R_w_c^T.
@@ -150,11 +153,14 @@ class ObjectInformationFilter(ClockedEstimator):
         self.time_since_update_s = 0.0
 
     # ------------------------------------------------------------------ (7)
-    def predict(self, dt_s: float) -> None:
-        """Integrate (7) without measurements over ``dt_s`` (s): exactly P <- P + Q dt, mean unchanged."""
+    def predict(self, dt_s: float, vel_w_m_s: np.ndarray | None = None) -> None:
+        """Integrate (7) without measurements over ``dt_s`` (s): exactly P <- P + Q dt; the mean moves by
+        ``vel_w_m_s`` dt (m/s, world; the predictor's velocity as a known input), or stays put without one."""
         if not self._advance(dt_s):
             return
         p = self.position_w_m
+        if vel_w_m_s is not None:
+            p = p + _checked("vel_w_m_s", vel_w_m_s, (3,)) * dt_s
         P = np.linalg.inv(self._S) + np.eye(3) * (self.q_m2_s * dt_s)
         S = np.linalg.inv(P)
         self._S = 0.5 * (S + S.T)

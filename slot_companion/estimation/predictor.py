@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..config.schema import ObjectEstimatorConfig
-from .information_filter import ClockedEstimator, information_weight, measurement_to_world
+from .information_filter import ClockedEstimator, ObjectInformationFilter, information_weight, measurement_to_world
 
 
 class ConstantVelocityPredictor(ClockedEstimator):
@@ -94,3 +94,12 @@ class ConstantVelocityPredictor(ClockedEstimator):
             raise RuntimeError("predictor not initialised: no measurement fused yet")
         k = np.arange(n_steps + 1)[:, None] * dt_s
         return self._x[:3] + k * self._x[3:]
+
+
+def predict_object(filt: ObjectInformationFilter, predictor: ConstantVelocityPredictor, dt_s: float) -> None:
+    """Advance both object estimators by ``dt_s`` (s): the filter's mean moves with the predictor's velocity
+    (a known input to (7); none while the predictor is lost), so its process noise covers only that velocity's
+    error, not the object's whole motion."""
+    moving = predictor.initialized and not predictor.lost
+    filt.predict(dt_s, predictor.velocity_w_m_s if moving else None)
+    predictor.predict(dt_s)

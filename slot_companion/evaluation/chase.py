@@ -19,7 +19,7 @@ import numpy as np
 from ..config import Config
 from ..estimation.information_filter import ObjectInformationFilter
 from ..estimation.measurement import measurement_cam, sample_measurement
-from ..estimation.predictor import ConstantVelocityPredictor
+from ..estimation.predictor import ConstantVelocityPredictor, predict_object
 from ..geometry import look_at_w_c
 from ..planning.ot_mpc import OtMpc, vech
 from ..planning.result import PlanStatus
@@ -126,8 +126,7 @@ def run_chase(
         t = k * dt
         p_t = object_position_w_m(motion, t)
         if k > 0:
-            filt.predict(dt)
-            pred.predict(dt)
+            predict_object(filt, pred, dt)
         if t >= next_meas_t - 1e-9:
             R_w_c = look_at_w_c(p_b, p_t)
             z, V = sample_measurement(p_t, p_b, R_w_c, e_rho, e_beta, rng)

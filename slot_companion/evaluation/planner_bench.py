@@ -14,7 +14,7 @@ import numpy as np
 from ..config import Config
 from ..estimation.information_filter import ObjectInformationFilter
 from ..estimation.measurement import sample_measurement
-from ..estimation.predictor import ConstantVelocityPredictor
+from ..estimation.predictor import ConstantVelocityPredictor, predict_object
 from ..geometry import look_at_w_c
 from ..planning.ot_mpc import OtMpc, vech
 from ..planning.pampc import Pampc
@@ -144,8 +144,7 @@ def cycle(config: Config, rng: np.random.Generator) -> dict:
         t = k * dt
         p_t = object_position_w_m("ellipse", t)
         if k > 0:
-            filt.predict(dt)
-            pred.predict(dt)
+            predict_object(filt, pred, dt)
         if k % meas_every == 0:
             R_w_c = look_at_w_c(x[:3], p_t)
             z, V = sample_measurement(p_t, x[:3], R_w_c, e_rho, e_beta, rng)

@@ -53,7 +53,7 @@ import numpy as np
 
 from ..config import Config
 from ..estimation.information_filter import EstimatorInputError, ObjectInformationFilter
-from ..estimation.predictor import ConstantVelocityPredictor
+from ..estimation.predictor import ConstantVelocityPredictor, predict_object
 from ..geometry import gimbal_rotation, quat_to_euler, quat_to_rot
 from ..localization.state_source import AutopilotTrack, NavState, select_nav_state
 from ..localization.visual_odometry import VoEstimate
@@ -247,8 +247,7 @@ class Pipeline:
             self._counts["clock_backwards"] += 1
             dt = 0.0
         self._t_prev = t if self._t_prev is None else max(t, self._t_prev)
-        self.filter.predict(dt)
-        self.predictor.predict(dt)
+        predict_object(self.filter, self.predictor, dt)
 
         R_w_c = quat_to_rot(st.q_wb) @ gimbal_rotation(st.gimbal_angles_rad, self.axes)
         snaps = inputs.perception
