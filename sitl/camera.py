@@ -118,6 +118,7 @@ class _BoxModel:
     # faces as corner indices into corners_o (the sides, then the top) and their outward normals
     FACES = ((0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7), (4, 5, 6, 7))
     NORMALS_O = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
+    FACE_INDEX = tuple(np.array(f) for f in FACES)
     TOP = 4
 
     def __init__(self, robot: GroundRobot) -> None:
@@ -165,6 +166,7 @@ class Camera:
         W, H = spec.width_px, spec.height_px
         self._a = ((np.arange(W) - spec.cx_px) / spec.fx_px).astype(np.float32)  # x/z of each column
         self._b = ((np.arange(H) - spec.cy_px) / spec.fy_px).astype(np.float32)  # y/z of each row
+        self._a64, self._b64 = self._a.astype(float), self._b.astype(float)
         self._K = spec.K
         n = H * W
         # noise banks, drawn in this order (pixel noise, depth, then the latency stream) only for sources that are on
@@ -178,6 +180,8 @@ class Camera:
         lat_rng = np.random.default_rng(int(self.rng.integers(2**63))) if self.errors.latency is not None else None
         self.delay = FrameDelay(self.errors.latency, lat_rng)
         self._sky_img: np.ndarray | None = None
+        self._depth_work: tuple[np.ndarray, ...] | None = None  # scratch buffers of _depth_to_mm
+        self._faces_src: tuple | None = None  # world.faces that _face_corners / _face_normals were stacked from
         self._last_pose: tuple[float, np.ndarray] | None = None
 
     @property
@@ -241,7 +245,7 @@ class Camera:
         """Noise-free frame: rgb uint8 (H, W, 3) and true depth float32 (H, W) in m (inf = nothing, <= 0 never)."""
         p = np.asarray(p_w_m, dtype=float).reshape(3)
         R_w_c = np.asarray(R_w_c, dtype=float).reshape(3, 3)
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(R_w_c)) and math.isfinite(t_s)):
+        if not (np.isfinite(p).all() and np.isfinite(R_w_c).all() and math.isfinite(t_s)):
             raise ValueError("camera pose and time must be finite")
         if abs(np.linalg.det(R_w_c) - 1.0) > 1e-3 or np.abs(R_w_c.T @ R_w_c - np.eye(3)).max() > 1e-3:
             raise ValueError("R_w_c must be a rotation matrix")
@@ -274,10 +278,12 @@ class Camera:
 
     def _draw_faces(self, R_cv_w: np.ndarray, p: np.ndarray, grey: np.ndarray, z: np.ndarray) -> None:
         """Composite the world's box / wall faces into grey / z in place (z-buffer, nearest surface wins)."""
-        K = self._K
-        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-        W, H = self.spec.width_px, self.spec.height_px
-        for face in self.world.faces:
+        s = self.spec
+        fx, fy, cx, cy = s.fx_px, s.fy_px, s.cx_px, s.cy_px
+        W, H = s.width_px, s.height_px
+        faces = self.world.faces
+        for i in self._candidate_faces(R_cv_w, p):
+            face = faces[i]
             cw = face.corners_w_m
             if face.normal_w @ (p - cw[0]) <= 1e-9:
                 continue  # back face (or seen edge-on)
@@ -285,10 +291,11 @@ class Camera:
             P = _near_clipped(fcv)
             if P is None:
                 continue
-            u = fx * P[:, 0] / P[:, 2] + cx
-            v = fy * P[:, 1] / P[:, 2] + cy
-            u0, v0 = max(int(math.floor(u.min())), 0), max(int(math.floor(v.min())), 0)
-            u1, v1 = min(int(math.ceil(u.max())) + 1, W), min(int(math.ceil(v.max())) + 1, H)
+            pts = P.tolist()
+            u = [fx * x / zc + cx for x, _, zc in pts]
+            v = [fy * y / zc + cy for _, y, zc in pts]
+            u0, v0 = max(math.floor(min(u)), 0), max(math.floor(min(v)), 0)
+            u1, v1 = min(math.ceil(max(u)) + 1, W), min(math.ceil(max(v)) + 1, H)
             if u0 >= u1 or v0 >= v1:
                 continue
             w, h = u1 - u0, v1 - v0
@@ -297,7 +304,7 @@ class Camera:
             d = float(n_cv @ fcv[0])
             k0, k1, k2 = np.float32(n_cv[0] / d), np.float32(n_cv[1] / d), np.float32(n_cv[2] / d)
             zf = cv2.divide(1.0, k0 * self._a[None, u0:u1] + (k1 * self._b[v0:v1] + k2)[:, None])
-            mask = _convex_mask(u - u0, v - v0, w, h)
+            mask = _convex_mask(np.subtract(u, u0), np.subtract(v, v0), w, h)
             z_roi = z[v0:v1, u0:u1]
             cv2.bitwise_and(mask, cv2.compare(zf, z_roi, cv2.CMP_LT), dst=mask)
             g_roi = grey[v0:v1, u0:u1]
@@ -307,6 +314,31 @@ class Camera:
                 cv2.copyTo(self._face_texture(face, fcv, P, (u0, v0, w, h)), mask, g_roi)
             cv2.copyTo(zf, mask, z_roi)
 
+    def _candidate_faces(self, R_cv_w: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Indices of the world faces that may be drawn: the per-face culling tests of :meth:`_draw_faces`
+        (back face, behind the near plane, wholly outside the image) for all faces at once, with margins
+        far above rounding (1e-6 m, 1e-3 px) so that only faces those exact tests reject are dropped.
+
+        Outside the image: all corners beyond one side plane of the view frustum, e.g. u > W for z > 0 is
+        the half-space fx x + (cx - W) z > 0; the near-clipped polygon lies in the corners' convex hull,
+        so it is beyond that side too."""
+        if self._faces_src is not self.world.faces:
+            faces = self.world.faces
+            self._face_corners = np.array([f.corners_w_m for f in faces], float).reshape(-1, 4, 3)
+            self._face_normals = np.array([f.normal_w for f in faces], float).reshape(-1, 3)
+            self._faces_src = faces
+        C, N = self._face_corners, self._face_normals
+        s = self.spec
+        front = np.einsum("fi,fi->f", N, p - C[:, 0]) > 1e-9 - 1e-6
+        X = (C - p) @ R_cv_w.T  # (F, 4, 3) corners in the OpenCV frame
+        x, y, z = X[..., 0], X[..., 1], X[..., 2]
+        ahead = z.max(axis=1) >= _NEAR_M - 1e-6
+        out = np.all(s.fx_px * x + (s.cx_px + 1.001) * z < -1e-6, axis=1)  # u < -1.001 px
+        out |= np.all(s.fx_px * x + (s.cx_px - s.width_px - 0.001) * z > 1e-6, axis=1)  # u > W + 0.001 px
+        out |= np.all(s.fy_px * y + (s.cy_px + 1.001) * z < -1e-6, axis=1)
+        out |= np.all(s.fy_px * y + (s.cy_px - s.height_px - 0.001) * z > 1e-6, axis=1)
+        return np.flatnonzero(front & ahead & ~out)
+
     def _face_texture(self, face, fcv: np.ndarray, P: np.ndarray, roi) -> np.ndarray:
         """A face's texture warped into the ROI (u0, v0, w, h) by its plane's exact homography, from the pyramid
         level with 1-2 texels per pixel at the visible part's typical depth."""
@@ -315,11 +347,11 @@ class Camera:
         z_typ = math.sqrt(max(float(zs.min()), _NEAR_M) * float(zs.max()))
         texels_per_px = z_typ / (self.spec.fx_px * face.m_per_px)
         levels = face.pyramid
-        k = int(np.clip(math.floor(math.log2(max(texels_per_px, 1.0))), 0, len(levels) - 1))
+        k = min(max(math.floor(math.log2(max(texels_per_px, 1.0))), 0), len(levels) - 1)
         tex = levels[k]
         lh, lw = tex.shape
         o, e_u, e_v = fcv[0], fcv[1] - fcv[0], fcv[3] - fcv[0]
-        M = np.column_stack([e_u / lw, e_v / lh, o + 0.5 * e_u / lw + 0.5 * e_v / lh])  # texel centre -> camera
+        M = _columns(e_u / lw, e_v / lh, o + 0.5 * e_u / lw + 0.5 * e_v / lh)  # texel centre -> camera
         H_tex_to_roi = np.array([[1.0, 0.0, -u0], [0.0, 1.0, -v0], [0.0, 0.0, 1.0]]) @ self._K @ M
         return cv2.warpPerspective(
             tex, np.linalg.inv(H_tex_to_roi), (w, h),
@@ -357,10 +389,15 @@ class Camera:
     def _ground_depth(self, R_w_cv: np.ndarray, height_m: float) -> np.ndarray:
         """Optical-axis depth of the plane z = 0 along each pixel's ray; inf where the ray misses it."""
         r = R_w_cv[2].astype(np.float32)  # world-z component of the ray (a, b, 1)
-        den = r[0] * self._a[None, :] + (r[1] * self._b + r[2])[:, None]
+        ra, rb = r[0] * self._a, r[1] * self._b + r[2]
+        z = ra[None, :] + rb[:, None]  # the denominator, then z in place
+        # float32 addition is monotonic in each term, so the largest denominator is ra.max() + rb.max()
+        if ra.max() + rb.max() < 0:  # every ray descends to the ground
+            return np.divide(np.float32(-height_m), z, out=z)
+        miss = z >= 0
         with np.errstate(divide="ignore"):
-            z = np.float32(-height_m) / den
-        z[den >= 0] = np.inf
+            np.divide(np.float32(-height_m), z, out=z)
+        np.copyto(z, np.inf, where=miss)
         return z
 
     def _sky_polygon(self, R_w_cv: np.ndarray) -> np.ndarray | None:
@@ -395,44 +432,65 @@ class Camera:
             if np.any(np.all(uv_all < 0, axis=0)) or np.any(np.all(uv_all > size, axis=0)):
                 return
         normals_w = _BoxModel.NORMALS_O @ R_w_o.T
+        s = self.spec
+        fx, fy, cx, cy, W, H = s.fx_px, s.fy_px, s.cx_px, s.cy_px, s.width_px, s.height_px
         for k, face in enumerate(_BoxModel.FACES):
             n_w = normals_w[k]
             if n_w @ (p_w_m - corners_w[face[0]]) <= 1e-9:
                 continue  # back face
-            fcv = corners_cv[list(face)]
+            fcv = corners_cv[_BoxModel.FACE_INDEX[k]]
             P = _near_clipped(fcv)
             if P is None:
                 continue
-            uv = self._K[:2, :2] @ (P[:, :2] / P[:, 2:]).T + self._K[:2, 2:3]
-            u0, v0 = np.floor(uv.min(axis=1)).astype(int)
-            u1, v1 = np.ceil(uv.max(axis=1)).astype(int) + 1
-            u0, v0 = max(u0, 0), max(v0, 0)
-            u1, v1 = min(u1, self.spec.width_px), min(v1, self.spec.height_px)
+            pts = P.tolist()
+            u = [x / zc * fx + cx for x, _, zc in pts]
+            v = [y / zc * fy + cy for _, y, zc in pts]
+            u0, v0 = max(math.floor(min(u)), 0), max(math.floor(min(v)), 0)
+            u1, v1 = min(math.ceil(max(u)) + 1, W), min(math.ceil(max(v)) + 1, H)
             if u0 >= u1 or v0 >= v1:
                 continue
             # per pixel: the ray's hit on the face plane, in face coordinates (s, t) along its two edges;
             # the pixel shows this face where the hit lies inside the rectangle and nearer than what is there
             n_cv = R_cv_w @ n_w
             o, e_s, e_t = fcv[0], fcv[1] - fcv[0], fcv[3] - fcv[0]
-            a, b = self._a[None, u0:u1].astype(float), self._b[v0:v1, None].astype(float)
+            a, b = self._a64[None, u0:u1], self._b64[v0:v1, None]
             with np.errstate(divide="ignore", invalid="ignore"):
-                zf = float(n_cv @ o) / (n_cv[0] * a + n_cv[1] * b + n_cv[2])
-                rel = (zf * a - o[0], zf * b - o[1], zf - o[2])
-                fs = (rel[0] * e_s[0] + rel[1] * e_s[1] + rel[2] * e_s[2]) / (e_s @ e_s)
-                ft = (rel[0] * e_t[0] + rel[1] * e_t[1] + rel[2] * e_t[2]) / (e_t @ e_t)
-                inside = (zf > 0) & (fs >= 0) & (fs <= 1) & (ft >= 0) & (ft <= 1)
+                zf = n_cv[0] * a + n_cv[1] * b
+                zf += n_cv[2]
+                np.divide(float(n_cv @ o), zf, out=zf)
+                # rel = (zf a - o0, zf b - o1, zf - o2); fs, ft = rel . e_s / |e_s|^2, rel . e_t / |e_t|^2
+                rel = zf * a
+                rel -= o[0]
+                fs, ft = rel * e_s[0], rel * e_t[0]
+                tmp = np.empty_like(zf)
+                np.multiply(zf, b, out=rel)
+                rel -= o[1]
+                fs += np.multiply(rel, e_s[1], out=tmp)
+                ft += np.multiply(rel, e_t[1], out=tmp)
+                np.subtract(zf, o[2], out=rel)
+                fs += np.multiply(rel, e_s[2], out=tmp)
+                ft += np.multiply(rel, e_t[2], out=tmp)
+                fs /= e_s @ e_s
+                ft /= e_t @ e_t
+                # inside: zf > 0 and 0 <= fs, ft <= 1 (a NaN fails, as it fails each comparison)
+                upd = zf > 0
+                cond = np.empty_like(upd)
+                upd &= np.greater_equal(np.minimum(fs, ft, out=tmp), 0, out=cond)
+                upd &= np.less_equal(np.maximum(fs, ft, out=tmp), 1, out=cond)
             zf = zf.astype(np.float32)
             z_roi = z[v0:v1, u0:u1]
-            upd = inside & (zf < z_roi)
+            upd &= np.less(zf, z_roi, out=cond)
             if not upd.any():
                 continue
             rgb_roi = rgb[v0:v1, u0:u1]
+            mask = upd.view(np.uint8)
             if k == _BoxModel.TOP:
-                rgb_roi[upd] = self._top_face_image(box, fcv, (u0, v0, u1, v1))[upd]
+                cv2.copyTo(self._top_face_image(box, fcv, (u0, v0, u1, v1)), mask, rgb_roi)
             else:
                 shade = 0.55 + 0.45 * max(0.0, float(n_w @ _LIGHT_W))
-                rgb_roi[upd] = np.clip(box.colour * shade, 0, 255).astype(np.uint8)
-            z_roi[upd] = zf[upd]
+                colour = np.clip(box.colour * shade, 0, 255).astype(np.uint8)
+                cv2.copyTo(cv2.merge([np.full(mask.shape, c, np.uint8) for c in colour]), mask, rgb_roi)
+            cv2.copyTo(zf, mask, z_roi)
 
     def _top_face_image(self, box: _BoxModel, face_cv: np.ndarray, roi) -> np.ndarray:
         """The top-face texture warped into the ROI (u0, v0, u1, v1) by the face plane's exact homography.
@@ -446,11 +504,11 @@ class Camera:
         levels = box.top_pyramid
         # the pyramid level with 1-2 texels per image pixel (less aliasing far away)
         px_per_m = self.spec.fx_px / max(float(np.mean(face_cv[:, 2])), _NEAR_M)
-        level = int(np.clip(np.floor(np.log2(max(_TOP_PX_PER_M / px_per_m, 1.0))), 0, len(levels) - 1))
+        level = min(max(int(np.floor(np.log2(max(_TOP_PX_PER_M / px_per_m, 1.0)))), 0), len(levels) - 1)
         tex = levels[level]
         lh, lw = tex.shape[:2]
         # texel centre (s, t) -> o + (s + 0.5) / lw e_u + (t + 0.5) / lh e_v  -> image via K
-        M = np.column_stack([e_u / lw, e_v / lh, o + 0.5 * e_u / lw + 0.5 * e_v / lh])
+        M = _columns(e_u / lw, e_v / lh, o + 0.5 * e_u / lw + 0.5 * e_v / lh)
         H_tex_to_roi = np.array([[1.0, 0.0, -u0], [0.0, 1.0, -v0], [0.0, 0.0, 1.0]]) @ self._K @ M
         return cv2.warpPerspective(
             tex, np.linalg.inv(H_tex_to_roi), (u1 - u0, v1 - v0),
@@ -470,6 +528,10 @@ class Camera:
 
     def _depth_to_mm(self, z_m: np.ndarray) -> np.ndarray:
         s, de = self.spec, self.errors.depth
+        if self._depth_work is None or self._depth_work[0].shape != z_m.shape:
+            self._depth_work = (np.empty(z_m.shape, np.float32), np.empty(z_m.shape, np.uint8),
+                                np.empty(z_m.shape, np.uint16))  # fmt: skip
+        zn, valid, mm = self._depth_work  # scratch (never returned): noisy depth (m), valid mask, depth (mm)
         if de is None:
             zn = z_m
         else:
@@ -478,15 +540,17 @@ class Camera:
             noise = self._depth_bank[off : off + n].reshape(z_m.shape)
             # inf (nothing) stays inf or becomes NaN, both fail the range test
             if de.std_per_m2 == 0 and de.bias_per_m == 0:  # zn = z + (std0 + k z) n
-                zn = cv2.scaleAdd(cv2.multiply(z_m, noise), de.std_per_m, z_m)
-                zn = cv2.scaleAdd(noise, de.std0_m, zn)
-            else:  # zn = (1 + bias) z + (std0 + k1 z + k2 z^2) n
-                std = cv2.addWeighted(cv2.multiply(z_m, z_m), de.std_per_m2, z_m, de.std_per_m, de.std0_m)
-                zn = cv2.addWeighted(z_m, 1.0 + de.bias_per_m, cv2.multiply(std, noise), 1.0, 0.0)
-        valid = cv2.inRange(zn, s.depth_min_m, s.depth_max_m)
-        out = np.zeros(z_m.shape, np.uint16)
-        cv2.copyTo(cv2.multiply(zn, 1000.0, dtype=cv2.CV_16U), valid, out)  # rounds to whole mm
-        return out
+                cv2.scaleAdd(cv2.multiply(z_m, noise, dst=zn), de.std_per_m, z_m, dst=zn)
+                cv2.scaleAdd(noise, de.std0_m, zn, dst=zn)
+            else:  # zn = (1 + bias) z + (std0 + k1 z + k2 z^2) n, std computed in zn
+                cv2.addWeighted(cv2.multiply(z_m, z_m, dst=zn), de.std_per_m2, z_m, de.std_per_m, de.std0_m, dst=zn)
+                cv2.addWeighted(z_m, 1.0 + de.bias_per_m, cv2.multiply(zn, noise, dst=zn), 1.0, 0.0, dst=zn)
+        cv2.inRange(zn, s.depth_min_m, s.depth_max_m, dst=valid)
+        cv2.multiply(zn, 1000.0, dst=mm, dtype=cv2.CV_16U)  # rounds to whole mm
+        return cv2.copyTo(mm, valid)  # a new array, 0 where not valid
+
+
+_NEXT_VERTEX = {n: np.r_[1:n, 0] for n in range(3, 33)}  # index of each vertex's successor, for n corners
 
 
 def _convex_mask(x: np.ndarray, y: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -494,28 +558,48 @@ def _convex_mask(x: np.ndarray, y: np.ndarray, w: int, h: int) -> np.ndarray:
     vertices (x, y) (px, in order; boundary included): the exact coverage rule, per row the span between
     the polygon's edges at the row's centre line."""
     x0, y0 = np.asarray(x, float), np.asarray(y, float)
-    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    nxt = _NEXT_VERTEX.get(len(x0))
+    if nxt is None:  # more corners than a clipped quad has
+        nxt = np.r_[1 : len(x0), 0]
+    x1, y1 = x0[nxt], y0[nxt]
     dy = y1 - y0
     keep = dy != 0
     x0, y0, x1, dy = x0[keep], y0[keep], x1[keep], dy[keep]
     rows = np.arange(h, dtype=float)
     t = (rows[None, :] - y0[:, None]) / dy[:, None]  # (edges, rows)
     xs = x0[:, None] + t * (x1 - x0)[:, None]
-    ok = (t >= 0.0) & (t <= 1.0)
-    lo = np.ceil(np.where(ok, xs, np.inf).min(axis=0) - 1e-9)
-    hi = np.floor(np.where(ok, xs, -np.inf).max(axis=0) + 1e-9)
-    cols = np.arange(w, dtype=float)
-    return ((cols[None, :] >= lo[:, None]) & (cols[None, :] <= hi[:, None])).view(np.uint8)
+    ok = t >= 0.0
+    ok &= t <= 1.0
+    lo = np.ceil(xs.min(axis=0, initial=np.inf, where=ok) - 1e-9)
+    end = np.floor(xs.max(axis=0, initial=-np.inf, where=ok) + 1e-9)
+    # per row the columns lo <= c <= hi, as the half-open int16 span [lo, hi + 1) clipped to the ROI
+    end += 1.0
+    for q in (lo, end):
+        np.maximum(q, 0.0, out=q)
+        np.minimum(q, w, out=q)
+    cols = np.arange(w, dtype=np.int16)[None, :]
+    mask = cols >= lo.astype(np.int16)[:, None]
+    mask &= cols < end.astype(np.int16)[:, None]
+    return mask.view(np.uint8)
+
+
+def _columns(*cols: np.ndarray) -> np.ndarray:
+    """The (3, n) matrix with these columns, as ``np.column_stack`` gives it (C order), with less overhead."""
+    M = np.empty((3, len(cols)))
+    for j, c in enumerate(cols):
+        M[:, j] = c
+    return M
 
 
 def _near_clipped(fcv: np.ndarray) -> np.ndarray | None:
     """A face's corners (OpenCV camera frame, m) clipped to z >= _NEAR_M; None when nothing is left."""
-    if np.all(fcv[:, 2] >= _NEAR_M):
+    zs = fcv[:, 2].tolist()
+    if min(zs) >= _NEAR_M:
         return fcv
-    if np.all(fcv[:, 2] < _NEAR_M):
+    if max(zs) < _NEAR_M:
         return None
-    P = np.asarray(_clip_polygon([tuple(x) for x in fcv], lambda *X: X[2] - _NEAR_M))
-    return P if len(P) >= 3 else None
+    P = _clip_polygon(fcv.tolist(), lambda *X: X[2] - _NEAR_M)
+    return np.array(P) if len(P) >= 3 else None
 
 
 def _clip_polygon(poly, f) -> list[tuple[float, ...]]:
@@ -529,5 +613,5 @@ def _clip_polygon(poly, f) -> list[tuple[float, ...]]:
             out.append(tuple(a))
         if (fa >= 0) != (fb >= 0):
             s = fa / (fa - fb)
-            out.append(tuple(np.asarray(a) + s * (np.asarray(b) - np.asarray(a))))
+            out.append(tuple(x + s * (y - x) for x, y in zip(a, b)))
     return out

@@ -269,3 +269,61 @@ def test_bad_pose_is_rejected():
         cam.render([0.0, float("nan"), 1.0], np.eye(3), 0.0)
     with pytest.raises(ValueError, match="rotation"):
         cam.render([0.0, 0.0, 1.0], 2.0 * np.eye(3), 0.0)
+
+
+def _reference_convex_mask(x, y, w, h):
+    """The coverage rule of sitl.camera._convex_mask written plainly (float spans, no clipping)."""
+    x0, y0 = np.asarray(x, float), np.asarray(y, float)
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    keep = y1 != y0
+    x0, y0, x1, dy = x0[keep], y0[keep], x1[keep], (y1 - y0)[keep]
+    t = (np.arange(h, dtype=float)[None, :] - y0[:, None]) / dy[:, None]
+    xs = x0[:, None] + t * (x1 - x0)[:, None]
+    ok = (t >= 0.0) & (t <= 1.0)
+    lo = np.ceil(np.where(ok, xs, np.inf).min(axis=0) - 1e-9)
+    hi = np.floor(np.where(ok, xs, -np.inf).max(axis=0) + 1e-9)
+    cols = np.arange(w, dtype=float)
+    return ((cols[None, :] >= lo[:, None]) & (cols[None, :] <= hi[:, None])).view(np.uint8)
+
+
+def test_convex_mask_is_the_exact_coverage_rule():
+    from sitl.camera import _convex_mask
+
+    rng = np.random.default_rng(3)
+    for i in range(400):
+        n, w, h = int(rng.integers(3, 7)), int(rng.integers(1, 200)), int(rng.integers(1, 200))
+        ang = np.sort(rng.uniform(0.0, 2.0 * math.pi, n))
+        r = rng.uniform(0.2, 1.5)  # polygons partly outside the ROI too
+        x, y = w / 2 + r * w * np.cos(ang), h / 2 + r * h * np.sin(ang)
+        if i % 3 == 0:
+            x, y = np.round(x), np.round(y)  # vertices and edges on pixel centres
+        if i % 5 == 0:
+            y[1] = y[0]  # a horizontal edge
+        if np.all(y == y[0]):
+            continue
+        np.testing.assert_array_equal(_convex_mask(x, y, w, h), _reference_convex_mask(x, y, w, h))
+
+
+def test_face_preculling_keeps_every_face_the_exact_tests_keep():
+    from sitl.camera import _near_clipped
+
+    sc = load_scenario("lab_ellipse")
+    cam = sc.make_camera(np.random.default_rng(0))
+    s, rng = cam.spec, np.random.default_rng(4)
+    for _ in range(200):
+        p = np.array([rng.uniform(-4, 4), rng.uniform(-4, 4), rng.uniform(0.2, 3.0)])
+        R_w_c = euler_zyx(rng.uniform(-0.5, 0.5), rng.uniform(-1.4, 0.6), rng.uniform(-math.pi, math.pi))
+        R_cv_w = (R_w_c @ R_C_CV).T
+        kept = set(cam._candidate_faces(R_cv_w, p).tolist())
+        for i, face in enumerate(cam.world.faces):  # the per-face tests of Camera._draw_faces
+            if face.normal_w @ (p - face.corners_w_m[0]) <= 1e-9:
+                continue
+            P = _near_clipped((face.corners_w_m - p) @ R_cv_w.T)
+            if P is None:
+                continue
+            u = s.fx_px * P[:, 0] / P[:, 2] + s.cx_px
+            v = s.fy_px * P[:, 1] / P[:, 2] + s.cy_px
+            in_u = max(math.floor(u.min()), 0) < min(math.ceil(u.max()) + 1, s.width_px)
+            in_v = max(math.floor(v.min()), 0) < min(math.ceil(v.max()) + 1, s.height_px)
+            if in_u and in_v:
+                assert i in kept
