@@ -327,3 +327,27 @@ def test_face_preculling_keeps_every_face_the_exact_tests_keep():
             in_v = max(math.floor(v.min()), 0) < min(math.ceil(v.max()) + 1, s.height_px)
             if in_u and in_v:
                 assert i in kept
+
+
+@pytest.mark.parametrize("rows", [1, 4])
+def test_a_face_whose_image_region_is_one_pixel_wide_is_drawn(rows):
+    """A face that reaches into the image up to the centres of its first column at the top-left corner, ``rows``
+    of them: its ROI is one column wide, and OpenCV's Python binding reads a (1, 1) or (4, 1) array as a
+    scalar (a lockstep table cell raised in ``copyTo`` on one). Those pixels take its value and depth, and
+    nothing else is drawn. The face stands fx m away so that its corners project exactly."""
+    from sitl.world import Face
+
+    spec = CameraSpec()
+    W, H, z_m = spec.width_px, spec.height_px, spec.fx_px
+    us, vs = (-3.0, 0.0), (-3.0, rows - 1.0)  # px: the region's edges pass through the pixel centres
+    corners_cv = np.array([[u - spec.cx_px, v - spec.cy_px, z_m]
+                           for u, v in ((us[0], vs[0]), (us[1], vs[0]), (us[1], vs[1]), (us[0], vs[1]))])  # fmt: skip
+    R_w_cv = R_C_CV  # camera at the origin, optical axis along world +x
+    face = Face(corners_w_m=corners_cv @ R_w_cv.T, normal_w=np.array([-1.0, 0.0, 0.0]), pyramid=(), value=77,
+                m_per_px=0.01)  # fmt: skip
+    cam = Camera(spec, build_world(WorldLayout(seed=2)))
+    cam.world = type("OneFace", (), {"faces": (face,)})()
+    grey, z = np.full((H, W), 255, np.uint8), np.full((H, W), np.inf, np.float32)
+    cam._draw_faces(R_w_cv.T, np.zeros(3), grey, z)
+    assert np.all(grey[:rows, 0] == 77) and np.allclose(z[:rows, 0], z_m)
+    assert np.count_nonzero(grey != 255) == rows and np.count_nonzero(np.isfinite(z)) == rows
