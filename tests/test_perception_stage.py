@@ -71,3 +71,28 @@ def test_the_vo_starts_at_the_vehicle_position_at_its_frame_and_waits_for_a_stat
     stage.process(frame, pos, q, np.array([0.3]), vel_w_m_s=vel, state_t_s=10.05)
     assert len(starts) == 1 and starts[0][0] == 10.0
     np.testing.assert_allclose(starts[0][1], pos - 0.05 * vel, atol=1e-12)
+
+
+def test_measured_from_the_visual_estimate_the_object_carries_its_position_covariance():
+    """With ``state_source: vision`` the object is measured from the VO's camera position, and V adds that
+    position's covariance (rotated into the camera frame); with the autopilot's state V is the detector's alone."""
+    cov_p = np.diag([4e-4, 1e-4, 9e-4])
+    est = SimpleNamespace(t_s=10.0, p_w_m=np.array([1.1, 2.0, 1.4]), cov_6=np.diag([*np.diag(cov_p), 1e-4, 1e-4, 1e-4]),
+                          lost=False, points_w_m=np.zeros((0, 3)))  # fmt: skip
+    pos, q, gimbal = np.array([1.0, 2.0, 1.5]), np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.3])
+    frame = SimpleNamespace(t_s=10.0, depth_mm=np.zeros((2, 2), np.uint16))
+    for source in ("vision", "autopilot"):
+        cfg = load_config([], [f"runtime.state_source={source}"])
+        stage = PerceptionStage(cfg)
+        meas = SimpleNamespace(z_c_m=np.array([2.0, 0.0, 0.0]), V_c_m2=np.eye(3) * 1e-3, range_m=2.0,
+                               bbox_px=(300, 220, 340, 260))  # fmt: skip
+        stage.detector.measure = lambda frame, R_w_c, meas=meas: meas
+        stage.vo.reset = lambda *a: None
+        stage.vo.step = lambda *a, **k: est
+        obs = stage.process(frame, pos, q, gimbal, state_t_s=10.0).observation
+        if source == "vision":
+            np.testing.assert_allclose(obs.p_cam_w_m, est.p_w_m)
+            np.testing.assert_allclose(obs.R_w_c @ (obs.V_c_m2 - meas.V_c_m2) @ obs.R_w_c.T, cov_p, atol=1e-15)
+        else:
+            np.testing.assert_allclose(obs.p_cam_w_m, pos)
+            np.testing.assert_array_equal(obs.V_c_m2, meas.V_c_m2)

@@ -39,7 +39,10 @@ VO_START_MAX_GAP_S = 0.1
 
 @dataclass(frozen=True)
 class ObjectObservation:
-    """One object measurement: z (m, camera frame), V (m^2), the camera rotation R_w_c and position (m, world)."""
+    """One object measurement: z (m, camera frame), V (m^2), the camera rotation R_w_c and position (m, world).
+
+    With the camera position from the visual estimate (``runtime.state_source: vision``), V also holds that
+    position's covariance (rotated into the camera frame): p_C + R_w_c z is the measured object position."""
 
     z_c_m: np.ndarray
     V_c_m2: np.ndarray
@@ -144,8 +147,13 @@ class PerceptionStage:
             info["bbox_px"] = [int(v) for v in meas.bbox_px]  # (u0, v0, u1, v1) of the detection, px
             use_vo = (self.cfg.runtime.state_source == "vision" and vo_est is not None and not vo_est.lost
                       and vo_est.t_s == frame.t_s)  # fmt: skip
-            p_cam = vo_est.p_w_m if use_vo else p_frame
-            obs = ObjectObservation(meas.z_c_m, meas.V_c_m2, R_w_c, p_cam, float(meas.range_m))
+            p_cam, V_c = p_frame, meas.V_c_m2
+            if use_vo:  # measured from the visual estimate's camera position: its error is the measurement's too
+                p_cam = vo_est.p_w_m
+                cov_p = np.asarray(vo_est.cov_6, float)[:3, :3]
+                if np.all(np.isfinite(cov_p)):
+                    V_c = V_c + R_w_c.T @ (0.5 * (cov_p + cov_p.T)) @ R_w_c
+            obs = ObjectObservation(meas.z_c_m, V_c, R_w_c, p_cam, float(meas.range_m))
         feats = self.feature_map.points_w_m()
         if self.vio is not None:
             info["vio_imu_rejected"], info["vio_imu_gaps"] = self.vio.n_rejected_imu, self.vio.n_imu_gaps
