@@ -51,8 +51,9 @@ sensor_model:                     # V = R_beta diag(rho^-2 e_rho, rho^-1 e_beta,
 
 object_estimator:                 # information filter (7) + constant-velocity Kalman predictor (sec. III-C)
   # process_noise_m2_s [chosen: the filter's mean moves with the predictor's velocity (a known input), so Q covers
-  # that velocity's error only; 0.001 makes the filter consistent: NEES 1.6-3.6 over Table I's cells, measured
-  # (docs/results/tables.md); 0.01 (the references' check) gave 0.8-1.0, an estimate 3x more uncertain than it is]
+  # that velocity's error only; 0.001 makes the filter consistent: NEES 1.4-3.6 over Table I's cells (OT-MPC and
+  # naive 1.6-3.6), measured (docs/results/tables.md); 0.01 gave 0.8-1.0 on the ellipse, an estimate 3x more
+  # uncertain than it is]
   process_noise_m2_s: 0.001       # m^2/s, isotropic Q of the random walk about the predictor's motion (A = 0) [chosen: see above]
   initial_var_m2: 1.0             # m^2, prior position variance per axis [chosen: hand-set]
   # noise_correlation_s [chosen: a camera's error at one viewpoint repeats frame after frame; with white
