@@ -491,7 +491,7 @@ class Camera:
             else:
                 shade = 0.55 + 0.45 * max(0.0, float(n_w @ _LIGHT_W))
                 colour = np.clip(box.colour * shade, 0, 255).astype(np.uint8)
-                cv2.copyTo(cv2.merge([np.full(mask.shape, c, np.uint8) for c in colour]), mask, rgb_roi)
+                cv2.copyTo(np.full((*mask.shape, 3), colour, np.uint8), mask, rgb_roi)
             cv2.copyTo(zf, mask, z_roi)
 
     def _top_face_image(self, box: _BoxModel, face_cv: np.ndarray, roi) -> np.ndarray:
