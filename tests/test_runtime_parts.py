@@ -67,6 +67,67 @@ def test_hover_thrust_is_clamped_and_frozen_where_it_must_be():
         HoverThrustEstimator(1.2, CFG.hover_thrust, G)
 
 
+def test_flown_thrust_is_the_time_weighted_thrust_of_the_sends_and_unknown_over_a_hold():
+    from slot_companion.runtime.hover_thrust import FlownThrust
+
+    f = FlownThrust(keep_s=1.0)
+    assert f.mean(0.0, 1.0) is None  # nothing sent yet
+    f.record(10.0, 0.40)
+    f.record(10.1, 0.50)
+    f.record(10.2, None)  # a hold: the autopilot's own thrust
+    f.record(10.3, 0.45)
+    assert f.mean(10.0, 10.1) == pytest.approx(0.40)
+    assert f.mean(10.05, 10.15) == pytest.approx(0.45)  # half at 0.40, half at 0.50
+    assert f.mean(10.12, 10.12) == 0.50  # an empty interval: the thrust in effect then
+    assert f.mean(10.15, 10.25) is None and f.mean(10.25, 10.35) is None  # a hold in the interval
+    assert f.mean(10.3, 11.0) == pytest.approx(0.45) and f.mean(9.9, 10.05) is None  # before the first send
+    for k in range(500):  # old stretches go, the one in effect keep_s before the newest stays
+        f.record(11.0 + 0.01 * k, 0.40 + 0.0001 * k)
+    assert len(f._t) < 200 and f.mean(14.99, 15.0) is not None and f.mean(10.0, 10.1) is None
+
+
+def test_the_hover_estimate_credits_no_thrust_to_a_hold_the_autopilot_flies_on_its_own():
+    """A busy companion: its plan goes stale, the streamer sends holds, and the autopilot's position controller
+    hovers at the true hover thrust (0.45) while the companion's last tracking thrust was a climb's (0.52). A
+    sample read late, or during the hold, must not credit 0.52 to a vehicle that did not accelerate: in a SITL
+    flight on a machine 85 % overloaded the estimate drifted 15 % high (0.517), and the vehicle climbed."""
+    from slot_companion.runtime.daemon import Counters
+    from slot_companion.runtime.streamer import SetpointStreamer
+    from slot_companion.runtime.supervisor import Setpoint
+
+    now, sent = [100.0], []
+    link = SimpleNamespace(autopilot=SimpleNamespace(mode="OFFBOARD"), send=sent.append)
+    telemetry = SimpleNamespace(pos=(0.0, 100.0, np.array([0.0, 0.0, 1.5])), att=(0.0, 100.0, np.array([1.0, 0, 0, 0])),
+                                age_s=lambda: 0.0)  # fmt: skip
+    est = HoverThrustEstimator(0.45, CFG.hover_thrust, G)
+    streamer = SetpointStreamer(CFG, link, telemetry, Counters(), clock=lambda: now[0], t0=0.0, hover=est)
+    streamer.set_state("track")
+    n_g = CFG.gimbal.n_g
+    vz, dt, vzs = 0.0, 0.01, []
+    for k in range(3000):  # 30 s: 0.05 s tracking a climb's thrust, then 0.45 s of holds (the plan stale)
+        now[0] = 100.0 + k * dt
+        if k % 50 == 0:
+            model_thrust = 0.52 * CFG.vehicle.hover_thrust / est.h  # sent as 0.52 through the estimate
+            sp = Setpoint(now[0], np.array([1.0, 0, 0, 0]), np.zeros(3), model_thrust, np.zeros(n_g), np.zeros(n_g),
+                          "sl_mpc")  # fmt: skip
+            assert streamer.offer(k, sp) is None
+        sent.clear()
+        streamer.send_once()
+        holding = sent[0].get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+        flown = 0.45 if holding else sent[0].thrust
+        vz += G * (flown / 0.45 - 1.0) * dt
+        vz -= 2.0 * vz * dt if holding else 0.0  # the hold brakes the climb
+        vzs.append(vz)  # the velocity at the end of this step, stamped with its time
+        if k < 3:
+            continue
+        t_sample = now[0] + dt - 0.03  # read 30 ms after the autopilot's stamp (a busy event loop)
+        prev = est.last_sample_t_s
+        thrust = None if prev is None else streamer.flown_thrust.mean(prev, t_sample)
+        est.update(t_sample, vzs[k - 3], thrust, 1.5, in_air=True)
+    assert streamer.counters.stale_holds > 2000 and est.updates > 100
+    assert abs(est.h - 0.45) / 0.45 < 0.02, est.h
+
+
 def test_param_values_decode_px4_bytewise_integers():
     as_float = struct.unpack("<f", struct.pack("<i", 4))[0]  # PX4 sends INT32 4 as these bytes
     assert param_value(SimpleNamespace(param_type=mav.MAV_PARAM_TYPE_INT32, param_value=as_float)) == 4.0

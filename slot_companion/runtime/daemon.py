@@ -291,8 +291,9 @@ class CompanionDaemon:
     def _update_hover(self) -> None:
         t = self.telemetry
         t_s, _, p, v = t.pos
-        sent = self.streamer.sent_thrust if self.streamer.state == "track" else None
-        tz = None if sent is None else t.vertical_thrust(sent)
+        prev = self.hover.last_sample_t_s  # the thrust flown since the previous sample, not the last one sent
+        flown = None if prev is None else self.streamer.flown_thrust.mean(prev, t_s)
+        tz = None if flown is None else t.vertical_thrust(flown)
         height = None if t.home_w_m is None else float(p[2] - t.home_w_m[2])
         self.hover.update(t_s, float(v[2]), tz, height, t.in_air)
 

@@ -10,10 +10,15 @@ autopilot's MPC_THR_HOVER, random-walks at ``process_std_per_s``, and updates on
 ``min_height_m``) and while |a_z| < ``max_accel_m_s2``; the estimate is clamped to seed (1 +- band).
 Acceleration and thrust are low-passed with the same time constant so that they stay aligned.
 Pure: clocked by its caller (``t_s`` in s on any monotonic clock).
+
+:class:`FlownThrust` says which thrust the estimator may credit: the one the autopilot flew over a velocity
+sample's interval, from the setpoints sent then, not the last one sent when the sample is read (a busy
+companion reads samples late), and none while a hold leaves the thrust to the autopilot's own controller.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 
 LOWPASS_TAU_S = 0.1  # s, shared low-pass of the acceleration and the commanded vertical thrust
@@ -43,6 +48,11 @@ class HoverThrustEstimator:
     @property
     def std(self) -> float:
         return math.sqrt(self.var)
+
+    @property
+    def last_sample_t_s(self) -> float | None:
+        """Time of the last velocity sample given to :meth:`update` (s), or None."""
+        return None if self._prev is None else self._prev[0]
 
     def to_autopilot(self, thrust_norm: float, model_hover_thrust: float) -> float:
         """A thrust computed with the model's hover thrust, re-mapped through the estimate (clipped to 0..1)."""
@@ -78,3 +88,45 @@ class HoverThrustEstimator:
         self.h = min(max(self.h + K * (self._a - pred), self.lo), self.hi)
         self.var = max((1.0 - K * H) * self.var, 1e-10)
         self.updates += 1
+
+
+class FlownThrust:
+    """The collective thrust (autopilot's 0..1) the autopilot flew, from the setpoints sent: a send at ``t_s``
+    (s, the sender's clock) is flown until the next one; a ``None`` send (a hold: the autopilot's position
+    controller picks its own thrust; or the stream stopped) makes that stretch unknown. Keeps ``keep_s`` of
+    history before the newest send."""
+
+    def __init__(self, keep_s: float = 1.0) -> None:
+        self.keep_s = float(keep_s)
+        self._t: list[float] = []
+        self._thrust: list[float | None] = []
+
+    def record(self, t_s: float, thrust: float | None) -> None:
+        if self._t and t_s < self._t[-1]:
+            return  # the clock is monotonic: a send from the past is a caller's error, not history
+        if self._thrust and thrust == self._thrust[-1]:
+            return  # the same thrust goes on: one stretch
+        self._t.append(float(t_s))
+        self._thrust.append(thrust)
+        cut = bisect.bisect_right(self._t, t_s - self.keep_s) - 1  # the send in effect keep_s ago stays
+        if cut > 64:
+            del self._t[:cut], self._thrust[:cut]
+
+    def mean(self, t0_s: float, t1_s: float) -> float | None:
+        """Time-weighted mean thrust flown over [t0_s, t1_s] (the one in effect at ``t1_s`` if the interval is
+        empty); None if any part of it has no known thrust (a hold, or before the first kept send)."""
+        i = bisect.bisect_right(self._t, t0_s) - 1
+        if i < 0:
+            return None
+        if t1_s <= t0_s:
+            return self._thrust[i]
+        total = 0.0
+        while i < len(self._t) and self._t[i] < t1_s:
+            thrust = self._thrust[i]
+            if thrust is None:
+                return None
+            start = max(self._t[i], t0_s)
+            end = min(self._t[i + 1], t1_s) if i + 1 < len(self._t) else t1_s
+            total += thrust * (end - start)
+            i += 1
+        return total / (t1_s - t0_s)

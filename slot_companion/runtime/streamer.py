@@ -34,6 +34,7 @@ from pymavlink.dialects.v20 import common as mav
 from ..geometry import quat_to_euler
 from ..mavlink import convert
 from ..mavlink.position_target import hold_target, position_target_message
+from .hover_thrust import FlownThrust
 from .telemetry import MAX_PREDICT_S
 from .wake import WakeTimer
 
@@ -51,7 +52,7 @@ class SetpointStreamer:
         self.plan: tuple | None = None  # (cycle, [(t_s, att, gim), ...]): the newest output and its next stages
         self._ahead: tuple = ((), ())  # the plan's later stages still to encode, and their times (s)
         self.encoded_t = -math.inf  # when the last valid tracking setpoint was made
-        self.sent_thrust: float | None = None  # the last collective thrust sent (autopilot's 0..1), or None
+        self.flown_thrust = FlownThrust()  # the thrust of each send (None: a hold or the stream stopped)
         self.hold = None  # the current hold's PositionTarget (NED)
         self._sent_cycle = -1
         self._last_send: float | None = None
@@ -66,7 +67,7 @@ class SetpointStreamer:
         if state not in STATES:
             raise ValueError(f"unknown streamer state {state!r}")
         if state != "track":
-            self.sent_thrust = None
+            self.flown_thrust.record(self.clock(), None)
         if state == "off":
             self._last_send = None
         if state == "track" and self.state != "track":
@@ -194,6 +195,7 @@ class SetpointStreamer:
         self.link.send(position_target_message(self.hold, self._t_ms(), m.target_system, m.target_component))
         self.counters.hold_setpoints_sent += 1
         self.last_hold_t = self.clock()
+        self.flown_thrust.record(self.last_hold_t, None)  # the autopilot's position controller picks the thrust
         self._count_send(None)
 
     def _current_pose(self) -> tuple | None:
@@ -211,8 +213,8 @@ class SetpointStreamer:
             self.link.send(mav.MAVLink_gimbal_manager_set_pitchyaw_message(
                 m.target_system, m.target_component, gim.flags, m.gimbal_device_id,
                 gim.pitch, gim.yaw, gim.pitch_rate, gim.yaw_rate))  # fmt: skip
-        self.sent_thrust = att.thrust
         self.last_track_t = self.clock()
+        self.flown_thrust.record(self.last_track_t, att.thrust)
         self.hold = None  # the vehicle moved on: a hold after this (a stale plan) holds where it is then
         self._count_send(key)
 
