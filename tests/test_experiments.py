@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 
+from slot_companion.config import load_config, sitl_config_files
 from slot_companion.evaluation import experiments as ex
 from slot_companion.evaluation.artifacts import read_tum, write_tum
 from slot_companion.evaluation.eval_cli import split_values
@@ -65,7 +66,10 @@ def test_protocol_cells():
         ("lab_station", "ot_mpc", "sl_mpc"), ("lab_station", "ot_mpc", "pampc"),
         ("lab_ellipse", "naive", "sl_mpc"), ("lab_ellipse", "naive", "pampc"),
         ("lab_ellipse", "ot_mpc", "sl_mpc"), ("lab_ellipse", "ot_mpc", "pampc")]  # fmt: skip
-    assert all(c.state_source == "vision" and "runtime.vision_estimator=vio" in c.overrides() for c in t2)
+    assert all(c.state_source == "vision" and not c.sets for c in t2)  # one default configuration for both tables
+    flown = load_config(sitl_config_files(), t2[0].overrides())
+    assert flown.runtime.state_source == "vision" and flown.runtime.vision_estimator == "vio"  # auto: on vision, vio
+    assert load_config(sitl_config_files(), t1[0].overrides()).runtime.vision_estimator == "vo"
     assert "ot_mpc.w_p=0" in ex.Cell("lab_ellipse", "naive", "pampc").overrides()
     with pytest.raises(ValueError, match="--high"):
         ex.Cell("lab_ellipse", "fast", "pampc")

@@ -82,7 +82,7 @@ def test_measured_from_the_visual_estimate_the_object_carries_its_position_covar
     pos, q, gimbal = np.array([1.0, 2.0, 1.5]), np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.3])
     frame = SimpleNamespace(t_s=10.0, depth_mm=np.zeros((2, 2), np.uint16))
     for source in ("vision", "autopilot"):
-        cfg = load_config([], [f"runtime.state_source={source}"])
+        cfg = load_config([], [f"runtime.state_source={source}", "runtime.vision_estimator=vo"])  # the VO path
         stage = PerceptionStage(cfg)
         meas = SimpleNamespace(z_c_m=np.array([2.0, 0.0, 0.0]), V_c_m2=np.eye(3) * 1e-3, range_m=2.0,
                                bbox_px=(300, 220, 340, 260))  # fmt: skip

@@ -197,10 +197,10 @@ runtime:
   view_planner_rate_hz: 10.0      # Hz [chosen: hand-set]
   low_level: sl_mpc               # sl_mpc | pampc (baseline) [paper: SL-MPC is the method]
   state_source: autopilot         # autopilot (MAVLink telemetry) | vision (VO) [chosen: VO is lost over white floor]
-  # vision_estimator [chosen: vo while the state comes from the autopilot (only its feature map is used); fly
-  # on vision with vio: in the daemon (HIGHRES_IMU forwarded to the perception process) a 10 s fly on ellipse
-  # had a VIO position error median 0.05-0.07 m against VO's 0.25 m; eval table2 flies on vio]
-  vision_estimator: vo            # vo (RGB-D visual odometry) | vio (visual-inertial, needs the IMU) [chosen: see above]
+  # vision_estimator [chosen: auto = vo while the state comes from the autopilot (only its feature map is used),
+  # vio when the vehicle flies on vision: in the daemon (HIGHRES_IMU forwarded to the perception process) a 10 s
+  # fly on ellipse had a VIO position error median 0.05-0.07 m against VO's 0.25 m]
+  vision_estimator: auto          # auto | vo (RGB-D visual odometry) | vio (visual-inertial, needs the IMU) [chosen: see above]
   setpoint_type: attitude         # attitude (type_mask 7) | body_rate (type_mask 128) [chosen: hand-set]
   flight_altitude_m: 1.5          # m, takeoff and initial altitude [chosen: hand-set]
   log_dir: logs                   # flight logs, relative to the working directory [chosen: interface]

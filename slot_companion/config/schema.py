@@ -323,6 +323,15 @@ class RuntimeConfig(_Section):
     control_cpus: tuple[Annotated[int, Field(ge=0, le=1023)], ...]  # CPUs of the control threads, [] = not pinned
     overload: OverloadConfig
 
+    @model_validator(mode="before")
+    @classmethod
+    def _estimator(cls, data):
+        """``vision_estimator: auto`` is ``vio`` while the vehicle flies on vision (``state_source: vision``) and
+        ``vo`` otherwise (only the feature map is used then); the validated config holds ``vo`` or ``vio``."""
+        if isinstance(data, dict) and data.get("vision_estimator") == "auto":
+            data = {**data, "vision_estimator": "vio" if data.get("state_source") == "vision" else "vo"}
+        return data
+
     @model_validator(mode="after")
     def _check(self) -> RuntimeConfig:
         _rule(

@@ -13,8 +13,8 @@ Protocol (the paper's):
   OT-MPC with the paper's objective and naive chasing, all with PAMPC as the low level.
 - **Table II** (self-localization): scenario 1 ``lab_station`` with OT-MPC, 2 ``lab_ellipse`` with
   naive chasing, 3 ``lab_ellipse`` with OT-MPC; each with SL-MPC and with PAMPC. By default the
-  vehicle flies on its own visual-inertial estimate (``runtime.state_source: vision``,
-  ``runtime.vision_estimator: vio``).
+  vehicle flies on its own visual-inertial estimate (``runtime.state_source: vision``, with which the
+  default ``runtime.vision_estimator: auto`` is ``vio``).
 
 **Failed** (Table II; defined here once): the localization declared itself lost for more than
 ``FAILED_LOST_S`` in total, or re-anchored (reset) at least once after its start-up (the first 1 s
@@ -112,8 +112,7 @@ def table2_cells(seeds: int, duration_s: float, state_source: str = "vision") ->
     """Table II: scenarios 1-3 x (SL-MPC, PAMPC), on ``state_source``."""
     scen = (("1 static, OT-MPC", "lab_station", "ot_mpc"), ("2 ellipse, naive", "lab_ellipse", "naive"),
             ("3 ellipse, OT-MPC", "lab_ellipse", "ot_mpc"))  # fmt: skip
-    sets = ("runtime.vision_estimator=vio",)  # the paper's estimator is visual-inertial (Dynamic-VINS)
-    return [Cell(sc, high, low, seed, duration_s, state_source, sets, label=label)
+    return [Cell(sc, high, low, seed, duration_s, state_source, label=label)
             for label, sc, high in scen for low in LOW_LEVELS for seed in range(seeds)]  # fmt: skip
 
 
