@@ -91,6 +91,25 @@ def test_nan_state_and_bad_reference_fail_cleanly(mpc1):
     assert mpc1.solve(0.01, mpc1.model.hover_state(np.zeros(3)), path, views).status is PlanStatus.OK
 
 
+def test_an_elastic_step_beyond_its_slack_bound_fails_and_drops_the_warm_start():
+    """The yaw-rate start below needs an elastic step of slack sum 1.24 (measured): inside the default bound
+    (2.5) it is flown; under a bound of 1.0 it is a FAILED plan (the supervisor's fallbacks fly) and the next solve
+    starts cold. In `fly` flights on a busy machine successive elastic steps of 3.3-10.8 alternated full and
+    minimum thrust; one flew the vehicle to 3.3 m/s and 3.27 m."""
+    cfg = load_config([], ["sl_mpc.max_elastic_violation=1.0"])
+    mpc = SlMpc(cfg)
+    x = mpc.model.hover_state(np.array([0.0, 0.0, 1.0]), 0.0, np.array([0.7]))
+    x[3:7] = euler_to_quat(-0.32, 0.57, -0.8)
+    x[10:13] = [0.3, 0.5, -3.3]
+    path, views = np.tile([0.0, 0.0, 1.0], (mpc.N + 1, 1)), np.tile(_view(-1.5, -0.6), (mpc.N, 1))
+    mpc.solve(0.0, mpc.model.hover_state(np.array([0.0, 0.0, 1.0]), 0.0, np.array([0.7])), path, views)
+    assert mpc.ocp._U is not None  # warm
+    res = mpc.solve(0.01, x, path, views)
+    assert res.status is PlanStatus.FAILED and not res.usable and "slack sum 1.24 > 1" in res.message, res.message
+    assert mpc.ocp._U is None and np.all(np.isfinite(res.u0))  # cold next time, and never NaN
+    assert SlMpc(load_config()).solve(0.0, x, path, views).status is PlanStatus.NOT_CONVERGED  # 1.24 <= 2.5
+
+
 @pytest.mark.parametrize("case", ["gimbal", "yaw_rate"])
 def test_a_start_beyond_the_bounds_is_planned_back_not_failed(mpc1, case):
     """A measured state the bounded inputs cannot bring inside its bounds by the next stage (the gimbal at

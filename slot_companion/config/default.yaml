@@ -117,6 +117,9 @@ sl_mpc:                           # whole-body NMPC (16)-(20)
   thrust_min_n: 2.0               # N [paper: PAMPC's limits, rpg_mpc]
   z_floor_m: 0.75                 # m, world z the plan keeps above; also PAMPC's [chosen: 0.15 m above the failsafe's 0.5 m above home, which is 0.1 m up (a landed vehicle's centre)]
   floor_rate_1_s: 2.0             # 1/s, sink rate allowed per m above z_floor_m (barrier v_z >= -a (z - z_floor)) [chosen: hand-set]
+  max_elastic_violation: 2.5      # sum of an elastic QP step's state-bound slacks (rad/s, rad, m/s) beyond which the
+                                  # step fails [chosen: 2x the 1.24 of a yaw rate 65 % over its bound, planned back;
+                                  # runaway steps on a busy machine measured 3.3-10.8 (planning/sl_mpc.py)]
   attitude_lookahead_s: [0.15, 0.15, 0.36]  # s, roll/pitch/yaw setpoints = the plan this far ahead, ~ 1 / attitude P gain (PX4 MC_*_P 6.5, 6.5, 2.8) [chosen: that reason]
   gimbal_lookahead_s: 0.07        # s, gimbal angle target = the plan this far ahead, ~ 1 / servo gain (2 zeta / omega_n) [chosen: that reason]
   # qp_solver [chosen: daqp; qpOASES (the paper's) aborted with "TQ factorisation" in closed loop, qrqp broke a

@@ -201,6 +201,7 @@ class SlMpcConfig(_Section):
     thrust_min_n: NonNeg
     z_floor_m: NonNeg
     floor_rate_1_s: Pos
+    max_elastic_violation: Pos
     attitude_lookahead_s: PosVec3
     gimbal_lookahead_s: Pos
     qp_solver: Literal["daqp", "qpoases", "qrqp"]

@@ -28,7 +28,11 @@ A QP step that cannot meet the state bounds (a measured body rate, tilt, gimbal 
 beyond its bound that the bounded inputs cannot undo by the next stage) is solved again elastic:
 each state bound gets a slack with an exact L1 penalty, so the plan violates the bounds only as much and as
 long as it must, and comes back inside (status NOT_CONVERGED, the violation in ``extras["elastic_violation"]``);
-the inputs' bounds stay hard. Without it such a state failed every cycle until the failsafe.
+the inputs' bounds stay hard. Without it such a state failed every cycle until the failsafe. An elastic step
+whose slack sum exceeds ``max_elastic_violation`` is no way back inside: it fails (the supervisor's fallbacks
+fly) and the warm start is dropped. Slack sums measured: 0.44 and 1.24 for a gimbal at its stop and a yaw rate
+65 % over its bound (planned back inside in 0.4 s); 3.3-10.8 in `fly` flights on a busy machine, where
+successive elastic steps alternated full and minimum thrust and one flew the vehicle to 3.3 m/s and 3.27 m.
 
 The setpoints for the autopilot are read off the plan ahead of t (the attitude loop must be told
 where the attitude should be, not where it is): roll and pitch at t + ``attitude_lookahead_s[0]``,
@@ -108,6 +112,7 @@ class OcpBounds:
     max_tilt_rad: float
     z_floor_m: float
     floor_rate_1_s: float
+    max_elastic_violation: float
 
     @classmethod
     def from_config(cls, cfg: Config) -> OcpBounds:
@@ -122,6 +127,7 @@ class OcpBounds:
             max_tilt_rad=cfg.sl_mpc.max_tilt_rad,
             z_floor_m=cfg.sl_mpc.z_floor_m,
             floor_rate_1_s=cfg.sl_mpc.floor_rate_1_s,
+            max_elastic_violation=cfg.sl_mpc.max_elastic_violation,
         )
 
 
@@ -371,6 +377,10 @@ class WholeBodyOcp:
         if not (np.all(np.isfinite(w)) and np.all(np.isfinite(Xs))):
             self.reset()
             return self._failed(f"non-finite solution (QP: {qp_status})", t0)
+        if elastic > self.bounds.max_elastic_violation:  # not a way back inside the bounds: a runaway step
+            self.reset()
+            return self._failed(f"elastic step's slack sum {elastic:.2f} > {self.bounds.max_elastic_violation:g} "
+                                f"(QP: {qp_status})", t0)  # fmt: skip
         status_text = f"{iterations} SQP iteration(s), QP: {qp_status}"
         if elastic >= 0.0:  # usable, but the state bounds were not all met: said
             status = PlanStatus.NOT_CONVERGED
