@@ -199,7 +199,7 @@ runtime:
   control_rate_hz: 100.0          # Hz, OT-MPC + SL-MPC loop and setpoint stream [paper]
   view_planner_rate_hz: 10.0      # Hz [chosen: hand-set]
   low_level: sl_mpc               # sl_mpc | pampc (baseline) [paper: SL-MPC is the method]
-  state_source: autopilot         # autopilot (MAVLink telemetry) | vision (VO) [chosen: VO is lost over white floor]
+  state_source: autopilot         # autopilot (MAVLink telemetry) | vision (the visual estimate) [chosen: VO is lost over white floor]
   # vision_estimator [chosen: auto = vo while the state comes from the autopilot (only its feature map is used),
   # vio when the vehicle flies on vision: in the daemon (HIGHRES_IMU forwarded to the perception process) a 10 s
   # fly on ellipse had a VIO position error median 0.05-0.07 m against VO's 0.25 m]

@@ -113,7 +113,7 @@ class FlownThrust:
             del self._t[:cut], self._thrust[:cut]
 
     def mean(self, t0_s: float, t1_s: float) -> float | None:
-        """Time-weighted mean thrust flown over [t0_s, t1_s] (the one in effect at ``t1_s`` if the interval is
+        """Time-weighted mean thrust flown over [t0_s, t1_s] (the one in effect at ``t0_s`` if the interval is
         empty); None if any part of it has no known thrust (a hold, or before the first kept send)."""
         i = bisect.bisect_right(self._t, t0_s) - 1
         if i < 0:
