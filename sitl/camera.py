@@ -294,11 +294,10 @@ class Camera:
             pts = P.tolist()
             u = [fx * x / zc + cx for x, _, zc in pts]
             v = [fy * y / zc + cy for _, y, zc in pts]
-            u0, v0 = max(math.floor(min(u)), 0), max(math.floor(min(v)), 0)
-            u1, v1 = min(math.ceil(max(u)) + 1, W), min(math.ceil(max(v)) + 1, H)
-            if u0 >= u1 or v0 >= v1:
+            roi = _pixel_roi(u, v, W, H)
+            if roi is None:
                 continue
-            u0, u1 = _two_columns(u0, u1, W)
+            u0, v0, u1, v1 = roi
             w, h = u1 - u0, v1 - v0
             # the plane n . X = d (OpenCV frame): along the ray z (a, b, 1), 1 / z = (n0 a + n1 b + n2) / d
             n_cv = R_cv_w @ face.normal_w
@@ -446,11 +445,10 @@ class Camera:
             pts = P.tolist()
             u = [x / zc * fx + cx for x, _, zc in pts]
             v = [y / zc * fy + cy for _, y, zc in pts]
-            u0, v0 = max(math.floor(min(u)), 0), max(math.floor(min(v)), 0)
-            u1, v1 = min(math.ceil(max(u)) + 1, W), min(math.ceil(max(v)) + 1, H)
-            if u0 >= u1 or v0 >= v1:
+            roi = _pixel_roi(u, v, W, H)
+            if roi is None:
                 continue
-            u0, u1 = _two_columns(u0, u1, W)
+            u0, v0, u1, v1 = roi
             # per pixel: the ray's hit on the face plane, in face coordinates (s, t) along its two edges;
             # the pixel shows this face where the hit lies inside the rectangle and nearer than what is there
             n_cv = R_cv_w @ n_w
@@ -585,13 +583,18 @@ def _convex_mask(x: np.ndarray, y: np.ndarray, w: int, h: int) -> np.ndarray:
     return mask.view(np.uint8)
 
 
-def _two_columns(u0: int, u1: int, width_px: int) -> tuple[int, int]:
-    """A ROI's columns [u0, u1) widened to at least 2 (inside the image): OpenCV's Python binding reads an
-    array of shape (1, 1) or (4, 1) as a scalar (a 1-pixel ROI raised in ``copyTo``). Every pixel of a ROI is
+def _pixel_roi(u, v, width_px: int, height_px: int) -> tuple[int, int, int, int] | None:
+    """The image ROI (u0, v0, u1, v1), half-open, of a polygon's projected corners ``u``, ``v`` (px), or None
+    when it misses the image. Widened to at least 2 columns (inside the image): OpenCV's Python binding reads
+    an array of shape (1, 1) or (4, 1) as a scalar (a 1-pixel ROI raised in ``copyTo``). Every pixel of a ROI is
     drawn by the exact per-pixel rules, so the extra column changes nothing."""
+    u0, v0 = max(math.floor(min(u)), 0), max(math.floor(min(v)), 0)
+    u1, v1 = min(math.ceil(max(u)) + 1, width_px), min(math.ceil(max(v)) + 1, height_px)
+    if u0 >= u1 or v0 >= v1:
+        return None
     if u1 - u0 == 1:
-        return (u0, u1 + 1) if u1 < width_px else (u0 - 1, u1)
-    return u0, u1
+        u0, u1 = (u0, u1 + 1) if u1 < width_px else (u0 - 1, u1)
+    return u0, v0, u1, v1
 
 
 def _columns(*cols: np.ndarray) -> np.ndarray:
