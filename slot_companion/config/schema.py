@@ -312,7 +312,7 @@ class RuntimeConfig(_Section):
     view_planner_rate_hz: Pos
     low_level: Literal["sl_mpc", "pampc"]
     state_source: Literal["autopilot", "vision"]
-    vision_estimator: Literal["vo", "vio"]
+    vision_estimator: Literal["auto", "vo", "vio"]  # auto is resolved to vo or vio before validation (_estimator)
     setpoint_type: Literal["attitude", "body_rate"]
     flight_altitude_m: Pos
     log_dir: str
