@@ -1,5 +1,5 @@
-"""runtime.cpu_scheduling: the control threads under SCHED_FIFO (children at normal scheduling) and on their own
-CPUs (the perception process on the others); refusals reported."""
+"""runtime.cpu_scheduling: the event loop's thread under SCHED_FIFO (the control worker and children at normal
+scheduling), the control threads on their own CPUs (the perception process on the others); refusals reported."""
 
 from __future__ import annotations
 
@@ -17,7 +17,6 @@ from slot_companion.runtime.cpu_scheduling import (
     restore,
     split_cpus,
     unpin,
-    worker_priority,
 )
 
 
@@ -91,7 +90,7 @@ def test_a_pinned_thread_and_the_threads_it_starts_run_on_its_cpus_and_it_is_res
 def test_the_control_worker_initializer_pins_its_thread():
     from concurrent.futures import ThreadPoolExecutor
 
-    with ThreadPoolExecutor(1, initializer=control_thread_init, initargs=(0, {ALLOWED[-1]})) as ex:
+    with ThreadPoolExecutor(1, initializer=control_thread_init, initargs=({ALLOWED[-1]},)) as ex:
         assert ex.submit(os.sched_getaffinity, 0).result() == {ALLOWED[-1]}
 
 
@@ -116,32 +115,39 @@ def test_the_perception_process_pins_itself_to_the_other_cpus():
         worker.close()
 
 
-def test_the_worker_runs_one_priority_below_the_event_loop_and_only_pinned():
-    """The event loop's thread at ``runtime.control_priority``, the worker one below, so that the stream and the
-    telemetry preempt a solve (at one priority a running solve finished first: lag p99 8.7-9.9 ms); no real-time
-    priority for unpinned control threads, which starved perception on its cores."""
-    from concurrent.futures import ThreadPoolExecutor
-
+@two_cpus
+def test_the_worker_stays_at_normal_scheduling_under_a_fifo_loop_and_only_pinned_loops_get_fifo():
+    """The event loop's thread at ``runtime.control_priority``; the control worker, started from it, at normal
+    scheduling (a FIFO worker took the control core from an unpinned SITL); no real-time priority for unpinned
+    control threads, which starved perception on its cores."""
     from slot_companion.config import load_config
     from slot_companion.runtime.scheduler import ControlLoop
 
-    assert (worker_priority(10), worker_priority(1), worker_priority(0)) == (9, 0, 0)
     def policy():
         return os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK, os.sched_getparam(0).sched_priority
 
-    with ThreadPoolExecutor(1, initializer=control_thread_init, initargs=(7, None)) as ex:
-        got = ex.submit(policy).result()
-    if got[0] != os.SCHED_FIFO:
-        pytest.skip("this machine refuses real-time scheduling")
-    assert got == (os.SCHED_FIFO, 6)
-
     def loop(cpus):
         cfg = load_config([], ["runtime.control_priority=10", f"runtime.control_cpus={cpus}"])
-        c = ControlLoop(cfg, None, None, None, None, None, clock=lambda: 0.0, t0=0.0)
-        c.worker.shutdown()
-        return c
+        return ControlLoop(cfg, None, None, None, None, None, clock=lambda: 0.0, t0=0.0)
 
-    assert loop("[]").priority == 0 and "not pinned" in loop("[]").priority_refusal
-    if len(ALLOWED) > 1:
-        pinned = loop(f"[{ALLOWED[0]}]")
-        assert pinned.priority == 10 and pinned.priority_refusal is None
+    c = loop("[]")
+    assert c.priority == 0 and "not pinned" in c.priority_refusal
+    c.worker.shutdown()
+
+    def run():  # the event loop's thread raised first; the worker thread starts from it at its first cycle
+        c = loop(f"[{ALLOWED[0]}]")
+        previous = raise_to_realtime(c.priority)
+        if isinstance(previous, str):
+            c.worker.shutdown()
+            return previous, None, None
+        try:
+            return c, policy(), c.worker.submit(policy).result()
+        finally:
+            restore(previous)
+            c.worker.shutdown()
+
+    c, loop_policy, worker_policy = _in_a_thread(run)
+    if isinstance(c, str):
+        pytest.skip(f"this machine refuses real-time scheduling: {c}")
+    assert c.priority == 10 and c.priority_refusal is None
+    assert loop_policy == (os.SCHED_FIFO, 10) and worker_policy == (os.SCHED_OTHER, 0)

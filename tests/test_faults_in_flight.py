@@ -911,9 +911,8 @@ LOAD_DURATION_S = 25.0  # s tracking in OFFBOARD (the load ends ~15 s in; leavin
 # threshold), and the object stayed in view 89-100 % of the load (26 % with 12). With 12, two more runs ended in the
 # supervisor's stall failsafe ("no fresh setpoint for 0.54 s"): past what the flight can ride out on this machine. The
 # loop at 50 Hz (above).
-# The overload flight's control threads at normal priority (runtime.control_priority 0): under SCHED_FIFO busy processes
-# at normal priority cannot take their core (what the priority is for), so it models other software at the control
-# threads' priority, or a computer that refuses the priority.
+# The overload flight's event loop at normal priority (runtime.control_priority 0), as it was measured: it models other
+# software at the control threads' priority, or a computer that refuses the priority.
 LOAD_SET = ("runtime.control_rate_hz=50", "runtime.control_priority=0")
 # How many busy processes overload the loop and how many stall it depends on the machine: 8 passed 4 runs here and
 # a CI run, then in a slower hour (auto faults flight cycle median 10.9 ms) the flight ended in the stall failsafe.

@@ -214,12 +214,12 @@ runtime:
                                   # [measured here: bench cycle median 3.7 ms]
   perception_latency_s: 0.01      # s, lockstep's model of the perception worker: frame -> snapshot in the control
                                   # cycle [measured here: bench perception median 3.4-3.7 ms, one control period]
-  control_priority: 0             # SCHED_FIFO priority of the event loop's thread (the control worker one below),
-                                  # 0 = normal scheduling; only with control_cpus (runtime.cpu_scheduling; needs
-                                  # root, CAP_SYS_NICE or LimitRTPRIO) [measured here: off; pinned, 10 met the
-                                  # lag, interval and re-send goals in 6 of 6 `fly` runs (lag p99 1.2-1.7 ms
-                                  # against 2.0-3.3 ms at 0), but beside the SITL on 2 cores the VIO flight's
-                                  # estimate was twice as old: docs/results/realtime.md]
+  control_priority: 10            # SCHED_FIFO priority of the event loop's thread (the control worker stays at
+                                  # normal scheduling), 0 = normal scheduling; only with control_cpus
+                                  # (runtime.cpu_scheduling; needs root, CAP_SYS_NICE or LimitRTPRIO; refused:
+                                  # logged, flown at normal scheduling) [measured here: 6 + 6 alternating 40 s
+                                  # `fly` runs, setpoint interval p99 10.7-10.9 ms against 11.4-12.8 ms at 0:
+                                  # docs/results/realtime.md]
   control_cpus: [0]               # CPUs of the event loop and the control worker; the perception process (and
                                   # fly's SITL) run on the others (runtime.cpu_scheduling); [] = not pinned; a CPU
                                   # this process may not use, or none left for perception: logged, not pinned

@@ -320,7 +320,7 @@ class RuntimeConfig(_Section):
     state_dir: str
     solve_time_s: NonNeg
     perception_latency_s: NonNeg
-    control_priority: Annotated[int, Field(ge=0, le=49)]  # SCHED_FIFO priority of the control threads, 0 = off
+    control_priority: Annotated[int, Field(ge=0, le=49)]  # SCHED_FIFO priority of the event loop's thread, 0 = off
     control_cpus: tuple[Annotated[int, Field(ge=0, le=1023)], ...]  # CPUs of the control threads, [] = not pinned
     overload: OverloadConfig
 

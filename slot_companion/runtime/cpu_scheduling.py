@@ -1,15 +1,17 @@
 """CPU scheduling of the control path's threads (the event loop and the control worker): priority and cores.
 
-Priority: ``runtime.control_priority`` P > 0 puts the event loop's thread under SCHED_FIFO at P and the control
-worker at P - 1 (:func:`worker_priority`; 0: normal scheduling), with SCHED_RESET_ON_FORK so that nothing they
-start (the perception process, a SITL) inherits it. The event loop above the worker: its setpoint stream and
-telemetry preempt a solve at once (at one priority, FIFO lets a running solve finish first: event-loop lag p99
-8.7-9.9 ms, docs/results/realtime.md). Only with the control threads pinned (``runtime.control_cpus``): on
-cores shared with perception, FIFO threads that run first whenever they are runnable starved it (the caller
-refuses the priority then). Both threads sleep between cycles, and a hung solver blocks (the watchdog acts);
-Linux's RT throttling leaves the rest of the system 5 % of a core regardless. Needs root, CAP_SYS_NICE or an
-RLIMIT_RTPRIO of at least P (the systemd unit's LimitRTPRIO); refused, the thread keeps its normal scheduling
-and the caller says so.
+Priority: ``runtime.control_priority`` P > 0 puts the event loop's thread (telemetry, the control ticks, the
+setpoint stream) under SCHED_FIFO at P, with SCHED_RESET_ON_FORK so that nothing it starts (the perception
+process, a SITL) inherits it. The control worker keeps normal scheduling. A woken stream preempts a running solve
+at once, and the solve shares the rest of the core with whatever else runs there. Measured on 2 cores
+(docs/results/realtime.md), 40 s ``fly`` runs: setpoint interval p99 10.7-10.9 ms, against 11.4-12.8 ms at
+normal scheduling. A FIFO worker one below the loop was no better for the stream, and it took the control core
+from a SITL that was not pinned (the VIO flight's estimate twice as old). Only with the control threads pinned
+(``runtime.control_cpus``): a FIFO loop on perception's cores would take them first (the caller refuses the
+priority then). The loop sleeps between its events, and a hung solver runs at normal scheduling. RT throttling
+is no safety net: where ``sched_rt_runtime_us`` equals its period (the development machine), a FIFO thread that
+never slept would keep its core. Needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO of at least P (the systemd unit's
+LimitRTPRIO). Refused, the thread keeps its normal scheduling and the caller says so.
 
 Cores: ``runtime.control_cpus`` (CPU numbers; empty = not pinned) pins the control threads to those CPUs and
 the perception process (and a SITL that ``fly`` starts) to the others the process may use (:func:`split_cpus`),
@@ -84,14 +86,7 @@ def unpin(previous: set[int] | None) -> None:
             pass
 
 
-def worker_priority(priority: int) -> int:
-    """The control worker's SCHED_FIFO priority for ``runtime.control_priority`` (0: normal scheduling): one below
-    the event loop's thread."""
-    return max(0, int(priority) - 1)
-
-
-def control_thread_init(priority: int, cpus: set[int] | None) -> None:
-    """Initializer of the control worker thread: its priority (:func:`worker_priority` of ``priority``, the
-    event loop's), then the cores (refusals are reported by the event loop's thread, which asks for the same)."""
-    raise_to_realtime(worker_priority(priority))
+def control_thread_init(cpus: set[int] | None) -> None:
+    """Initializer of the control worker thread: its cores (a refusal is reported by the event loop's thread,
+    which asks for the same). Its scheduling stays normal (the module docstring)."""
     pin(cpus)

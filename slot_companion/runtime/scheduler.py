@@ -21,11 +21,11 @@
 - With ``runtime.vision_estimator: vio``: each HIGHRES_IMU (at ``mavlink.imu_rate_hz``) on the frames' clock into the
   perception process's IMU ring (:meth:`ControlLoop.imu`); the shared vehicle state carries its own time on
   that clock, so that a perception process behind its camera starts the VO / VIO from the state at its time.
-- Priority and cores (:mod:`.cpu_scheduling`): with ``runtime.control_priority`` > 0 (off by default: on 2
-  cores it starved perception), the event loop's thread (telemetry, the control ticks, the setpoint stream)
-  and the control worker run under SCHED_FIFO where the OS permits it (a refusal is logged,
-  ``control_priority_refused``). With ``runtime.control_cpus``, they run on those CPUs and the perception
-  process on the others (a refusal is logged, ``control_cpus_refused``).
+- Priority and cores (:mod:`.cpu_scheduling`): with ``runtime.control_cpus``, the event loop's thread and the
+  control worker run on those CPUs and the perception process on the others (a refusal is logged,
+  ``control_cpus_refused``). Pinned, with ``runtime.control_priority`` > 0, the event loop's thread (telemetry,
+  the control ticks, the setpoint stream) runs under SCHED_FIFO where the OS permits it (a refusal is logged,
+  ``control_priority_refused``); the control worker keeps normal scheduling.
 - Overload (:mod:`.overload`): each tick that finds the worker busy or wakes more than half a period late
   is late; too many late ticks in a window and the loop sheds work in a defined way (the view planner at
   1 / ``runtime.overload.view_rate_divisor`` of its rate, OT-MPC on every ``ot_mpc_divisor``-th cycle,
@@ -81,7 +81,7 @@ class ControlLoop:
         if cfg.runtime.control_priority and not self.control_cpus:
             self.priority_refusal = "not pinned (runtime.control_cpus): on perception's cores they would starve it"
         self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pipeline", initializer=control_thread_init,
-                                         initargs=(self.priority, self.control_cpus))  # fmt: skip
+                                         initargs=(self.control_cpus,))  # fmt: skip
         self.solve: asyncio.Future | None = None
         self.solve_started_t = -math.inf  # when the running (or last) cycle was handed to the worker
         self.snapshots: deque = deque(maxlen=8)  # perception snapshots not yet taken by a cycle
@@ -211,7 +211,7 @@ class ControlLoop:
     # ------------------------------------------------------------------ control
     async def run(self) -> None:
         """The control ticks, on the event loop's thread, which runs at ``runtime.control_priority`` while this
-        runs (:mod:`.cpu_scheduling`; the worker thread one below, from its start), when the threads are pinned."""
+        runs when the threads are pinned (:mod:`.cpu_scheduling`; the worker thread at normal scheduling)."""
         previous = raise_to_realtime(self.priority) if self.priority_refusal is None else self.priority_refusal
         if isinstance(previous, str):
             log.warning("control threads at normal priority: %s", previous)
