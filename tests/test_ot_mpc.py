@@ -125,6 +125,33 @@ def test_warm_start_is_the_previous_plan_shifted_in_time():
     assert mpc._warm is None
 
 
+def test_the_damped_rti_step_does_not_flip_the_chase_from_side_to_side():
+    """The chase's start in every lockstep scenario: at rest 2.2 m from the object straight ahead (beyond the
+    band), the SITL's sensor model, the same state each 10 ms cycle. With full RTI steps (step_damping 0) the
+    plan's stage-5 lateral position flipped between +0.255 and -0.255 m every cycle (measured; the roll setpoints
+    followed at +-20 deg); damped, it stays within 0.01 m of straight ahead (measured 0.001-0.003 m) and never
+    reverses by more than 0.05 m."""
+    from slot_companion.config import sitl_config_files
+
+    def lateral(overrides):
+        mpc = OtMpc(load_config(sitl_config_files(), overrides))
+        p_b, p_t = np.array([0.4, 0.0, 1.5]), np.array([2.0, -0.001, 0.09])
+        S = 0.2 * fim_world(p_b, p_t, 0.04, 4e-4) + np.eye(3)
+        x0, pt = np.concatenate([p_b, np.zeros(3), vech(S)]), np.tile(p_t, (mpc.n + 1, 1))
+        ys = []
+        for k in range(40):
+            res = mpc.solve(x0, pt, 0.01 * k)
+            assert res.status is PlanStatus.OK, res.message
+            ys.append(res.extras["path_w_m"][5, 1])
+        d = np.diff(ys)
+        return np.array(ys), int(np.sum((d[1:] * d[:-1] < 0) & (np.abs(d[1:]) > 0.05)))
+
+    ys, flips = lateral([])
+    assert flips == 0 and np.max(np.abs(ys)) < 0.01
+    ys, flips = lateral(["ot_mpc.step_damping=0"])  # the full step: what the damping is for
+    assert flips > 30 and np.max(np.abs(ys)) > 0.2
+
+
 def test_codegen_falls_back_to_the_uncompiled_solver_without_a_compiler(monkeypatch):
     import slot_companion.planning.codegen as codegen
 
@@ -213,18 +240,19 @@ def _fly(mpc, x0, pt, u_f, steps):
 
 def test_the_chase_moves_round_to_look_at_the_object_toward_the_features():
     """Features north of a static object, the naive chaser at rest north-north-east of it (looking south, at
-    nothing): with the localizability term it moves round to the south side (measured: in 11-12 s, round the
-    east, climbing to 1.47 m on the way; cos 0.98 at 15 s), inside the distance band; without it (w_features 0)
-    it stays where it is."""
+    nothing): with the localizability term it moves round to the south side, inside the distance band; without it
+    (w_features 0) it stays where it is. One RTI step per 0.1 s stage here (the daemon takes 10), so the damped
+    step (``step_damping``) slows it: measured cos 0.89 at 20 s, 0.97 at 25 s, climbing to 1.5 m on the way
+    (full steps: 0.99 at 15 s)."""
     u_f = np.array([0.0, 0.8, 0.1])
     x0 = _state(p_b=(0.4, 1.55, 0.8))  # 1.65 m from the object at (0, 0, 0)
     on = OtMpc(load_config(overrides=["ot_mpc.w_p=0"]))
-    x = _fly(on, x0, _static(on), u_f, 150)
+    x = _fly(on, x0, _static(on), u_f, 250)
     e = -x[:3]  # vehicle -> object
     assert e[1] / np.linalg.norm(e[:2]) > 0.9  # looking north: cos of the angle from north > 0.9
     assert 1.45 < np.linalg.norm(x[:3]) < 1.85
     off = OtMpc(load_config(overrides=["ot_mpc.w_p=0", "ot_mpc.w_features=0"]))
-    x = _fly(off, x0, _static(off), u_f, 150)
+    x = _fly(off, x0, _static(off), u_f, 250)
     np.testing.assert_allclose(x[:3], x0[:3], atol=0.05)
 
 

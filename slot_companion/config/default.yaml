@@ -87,6 +87,10 @@ ot_mpc:                           # OCP (11)
   slack_weight: 1000.0            # exact L1 penalty on soft-band violations: per m^2 of d^2 (distance), per m (altitude) [chosen: hand-set]
   integrator_substeps: 2          # RK4 substeps per dt, at least; raised at build so that 2 q |S| h <= 1 ((7) gets stiff with white 30 Hz frames) [chosen: stability]
   mode: rti                       # rti = one SQP iteration per cycle [paper]; converge = iterate to convergence
+  # step_damping [chosen: 2.5x the smallest that stopped it, measured here: with 0 (a full step) the plans of the
+  # chase's first 0.3-0.5 s flipped from one side of the object to the other every cycle (roll setpoints +-20 deg at
+  # 50 Hz, in every lockstep scenario); 0.5 did not stop it, 1-5 did, Table I unchanged (docs/results/fly.md)]
+  step_damping: 2.5               # (m/s^2)^-2 per stage, proximal weight on an RTI step's change of the accelerations
   max_iter: 100                   # SQP iterations in converge mode [chosen: hand-set]
   codegen: true                   # compile the OCP linearisation to C once (gcc -O1, ~15 s at the first start, cached on disk by a hash of its structure: the weights and the sensor model are parameters; falls back if no compiler) [chosen: 0.9 -> 0.13 ms per linearisation, docs/results/realtime.md]
 

@@ -161,6 +161,7 @@ class OtMpcConfig(_Section):
     slack_weight: Pos
     integrator_substeps: PosInt
     mode: Literal["rti", "converge"]
+    step_damping: NonNeg  # (m/s^2)^-2 per stage: proximal weight on an RTI step's change of the accelerations
     max_iter: PosInt
     codegen: bool
 

@@ -33,14 +33,19 @@ infeasible and reported as FAILED.
 Naive chasing is the same problem with w_p = 0.
 
 The NLP is built once at construction, stage-ordered so that HPIPM solves its QP by the Riccati
-structure. ``mode: rti`` takes one full SQP step per call (real-time iteration) with an
+structure. ``mode: rti`` takes one SQP step per call (real-time iteration) with an
 objective-only Hessian (Gauss-Newton-like; convexified: for a_optimal the Hessian of log g drops the
 negative rank-1 part -grad g grad g^T / g^2), warm-started from the previous controls shifted by the
-time since the previous call and rolled out from the current state; ``mode: converge`` iterates the
-same SQP with line search to convergence (``max_iter``), for reference. The linearisation maps one stage's
-function over the horizon (its code holds one stage, not N). ``codegen: true`` compiles it and the warm
-start's roll-out to C once (cached on disk, keyed by a hash of the function) and falls back to the
-uncompiled function when no compiler is present or compilation fails. The weights, the sensor model, q,
+time since the previous call and rolled out from the current state. The rti step is damped: its QP adds
+``step_damping`` |a_k - a_k,guess|^2 per stage to its cost (a proximal, Levenberg-Marquardt term; it vanishes
+at a fixed point, so what the iteration converges to is unchanged). The Hessian leaves out the dynamics'
+curvature (how S bends with p_b). With full steps the plans flipped every cycle at the chase's start, from one
+side of the object, straight ahead, to the other: roll setpoints +-20 deg at 50 Hz for 0.3-0.5 s in every
+lockstep scenario, and in ``fly`` the QPs of SL-MPC, which follows the path, then went infeasible.
+``mode: converge`` iterates the same SQP with line search to convergence (``max_iter``), for reference. The
+linearisation maps one stage's function over the horizon (its code holds one stage, not N). ``codegen: true``
+compiles it and the warm start's roll-out to C once (cached on disk, keyed by a hash of the function) and falls
+back to the uncompiled function when no compiler is present or compilation fails. The weights, the sensor model, q,
 the information rate and the state scaling are a parameter of the functions (``_p_const``), not built in,
 so that one compiled file serves every tuning of them.
 """
@@ -329,6 +334,10 @@ class OtMpc:
                 "res_g_max": 1e-6, "res_b_max": 1e-6, "res_d_max": 1e-6, "res_m_max": 1e-6,
             },
         }
+        # the RTI step's proximal term on the accelerations (the fixed point is the same; see the module docstring)
+        prox = np.zeros(nw)
+        prox[self._idx_u.ravel()] = 2.0 * c.step_damping  # the cost's Hessian: step_damping |da|^2
+        self._step_prox = ca.DM(ca.Sparsity.diag(nw), prox) if c.step_damping > 0 else None
         self._qp = ca.conic("ot_mpc_qp", "hpipm", {"h": self._lin.sparsity_out("hess"),
                                                    "a": self._lin.sparsity_out("jac_g")}, qp_opts)  # fmt: skip
         self._nlp = None
@@ -466,12 +475,11 @@ class OtMpc:
     def _rti_step(
         self, w0: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray
     ) -> tuple[np.ndarray, int, bool | None, str]:
-        """One SQP step: linearise at w0, solve the QP for the step, take it in full."""
+        """One SQP step: linearise at w0, solve the damped QP for the step, take it."""
         grad, g, jac, hess = self._lin(w0, p)
         g = np.asarray(g).ravel()
-        sol = self._qp(
-            h=hess, g=grad, a=jac, lba=self._lbg - g, uba=self._ubg - g, lbx=lbw - w0, ubx=ubw - w0,
-        )
+        h = hess + self._step_prox if self._step_prox is not None else hess
+        sol = self._qp(h=h, g=grad, a=jac, lba=self._lbg - g, uba=self._ubg - g, lbx=lbw - w0, ubx=ubw - w0)
         st = self._qp.stats()
         ret = str(st.get("return_status", ""))
         if not st.get("success", False):
