@@ -135,9 +135,8 @@ def test_the_damped_rti_step_does_not_flip_the_chase_from_side_to_side():
 
     def lateral(overrides):
         mpc = OtMpc(load_config(sitl_config_files(), overrides))
-        p_b, p_t = np.array([0.4, 0.0, 1.5]), np.array([2.0, -0.001, 0.09])
-        S = 0.2 * fim_world(p_b, p_t, 0.04, 4e-4) + np.eye(3)
-        x0, pt = np.concatenate([p_b, np.zeros(3), vech(S)]), np.tile(p_t, (mpc.n + 1, 1))
+        p_t = (2.0, -0.001, 0.09)
+        x0, pt = _state(p_b=(0.4, 0.0, 1.5), p_t=p_t), _static(mpc, p_t)
         ys = []
         for k in range(40):
             res = mpc.solve(x0, pt, 0.01 * k)

@@ -91,6 +91,19 @@ def test_nan_state_and_bad_reference_fail_cleanly(mpc1):
     assert mpc1.solve(0.01, mpc1.model.hover_state(np.zeros(3)), path, views).status is PlanStatus.OK
 
 
+def _start_beyond_the_bounds(mpc, case: str) -> np.ndarray:
+    """A hover state 1 m up that the bounded inputs cannot bring inside its bounds by the next stage: ``gimbal``
+    at 1.55 rad moving down at 2 rad/s against its 1.57 rad stop; ``yaw_rate`` tilted, yawing at 3.3 rad/s against
+    2 rad/s (as the autopilot flew in a CI run)."""
+    x = mpc.model.hover_state(np.array([0.0, 0.0, 1.0]), 0.0, np.array([1.55 if case == "gimbal" else 0.7]))
+    if case == "gimbal":
+        x[14] = 2.0
+    else:
+        x[3:7] = euler_to_quat(-0.32, 0.57, -0.8)
+        x[10:13] = [0.3, 0.5, -3.3]
+    return x
+
+
 def test_an_elastic_step_beyond_its_slack_bound_fails_and_drops_the_warm_start():
     """The yaw-rate start below needs an elastic step of slack sum 1.24 (measured): inside the default bound
     (2.5) it is flown; under a bound of 1.0 it is a FAILED plan (the supervisor's fallbacks fly) and the next solve
@@ -98,9 +111,7 @@ def test_an_elastic_step_beyond_its_slack_bound_fails_and_drops_the_warm_start()
     minimum thrust; one flew the vehicle to 3.3 m/s and 3.27 m."""
     cfg = load_config([], ["sl_mpc.max_elastic_violation=1.0"])
     mpc = SlMpc(cfg)
-    x = mpc.model.hover_state(np.array([0.0, 0.0, 1.0]), 0.0, np.array([0.7]))
-    x[3:7] = euler_to_quat(-0.32, 0.57, -0.8)
-    x[10:13] = [0.3, 0.5, -3.3]
+    x = _start_beyond_the_bounds(mpc, "yaw_rate")
     path, views = np.tile([0.0, 0.0, 1.0], (mpc.N + 1, 1)), np.tile(_view(-1.5, -0.6), (mpc.N, 1))
     mpc.solve(0.0, mpc.model.hover_state(np.array([0.0, 0.0, 1.0]), 0.0, np.array([0.7])), path, views)
     assert mpc.ocp._U is not None  # warm
@@ -119,12 +130,7 @@ def test_a_start_beyond_the_bounds_is_planned_back_not_failed(mpc1, case):
     gimbal 0.13, 0.18, 0.13 rad over at stages 1-3, yaw rate 0.85, 0.39 rad/s at stages 1-2), then stays inside."""
     mpc1.reset()
     b = mpc1.ocp.bounds
-    x = mpc1.model.hover_state(np.array([0.0, 0.0, 1.0]), 0.0, np.array([1.55 if case == "gimbal" else 0.7]))
-    if case == "gimbal":
-        x[14] = 2.0
-    else:
-        x[3:7] = euler_to_quat(-0.32, 0.57, -0.8)
-        x[10:13] = [0.3, 0.5, -3.3]
+    x = _start_beyond_the_bounds(mpc1, case)
     path, views = np.tile([0.0, 0.0, 1.0], (mpc1.N + 1, 1)), np.tile(_view(-1.5, -0.6), (mpc1.N, 1))
     res = mpc1.solve(0.0, x, path, views)
     assert res.status is PlanStatus.NOT_CONVERGED and res.usable and "elastic: optimal" in res.message, res.message
