@@ -79,7 +79,8 @@ class ControlLoop:
         self.priority = cfg.runtime.control_priority if self.control_cpus else 0
         self.priority_refusal = None
         if cfg.runtime.control_priority and not self.control_cpus:
-            self.priority_refusal = "not pinned (runtime.control_cpus): on perception's cores they would starve it"
+            self.priority_refusal = ("not pinned (runtime.control_cpus): on perception's cores a FIFO event loop "
+                                     "would starve it")
         self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pipeline", initializer=control_thread_init,
                                          initargs=(self.control_cpus,))  # fmt: skip
         self.solve: asyncio.Future | None = None
